@@ -1,0 +1,1 @@
+"""Data: BVH in and out, real two-person loaders, the windowed dataset."""

@@ -1,0 +1,134 @@
+"""Training losses of the two-character model (SPEC §3, InterGen's losses).
+
+All terms compare the predicted clean window with the true one. The geometric terms work on
+de-normalised positions (metres) and apply only to samples with diffusion step ``t <= t_max``
+(700), where the prediction is close enough to a body for geometry to mean something.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from mcia import representation as rep
+from mcia.data.skeleton import BONES, FOOT_JOINTS
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """Weights of SPEC §3 (InterGen's)."""
+
+    mse: float = 1.0
+    velocity: float = 30.0
+    bone_length: float = 10.0
+    foot_skating: float = 30.0
+    distance_map: float = 3.0
+    relative_facing: float = 0.01
+    distance_map_threshold_m: float = 1.0
+    t_max: int = 700
+
+
+class LossTerms(NamedTuple):
+    total: jax.Array
+    mse: jax.Array
+    velocity: jax.Array
+    bone_length: jax.Array
+    foot_skating: jax.Array
+    distance_map: jax.Array
+    relative_facing: jax.Array
+
+
+_CHILD = jnp.array([c for c, _ in BONES])
+_PARENT = jnp.array([p for _, p in BONES])
+
+
+def bone_lengths(positions: jax.Array) -> jax.Array:
+    """[..., 22, 3] -> [..., 21] metres."""
+    return jnp.linalg.norm(positions[..., _CHILD, :] - positions[..., _PARENT, :], axis=-1)
+
+
+def cross_distance_map(positions: jax.Array) -> jax.Array:
+    """Joint-to-joint distances between the two persons. [..., 2, F, 22, 3] -> [..., F, 22, 22]."""
+    a = positions[..., 0, :, :, None, :]
+    b = positions[..., 1, :, None, :, :]
+    return jnp.sqrt(jnp.sum((a - b) ** 2, axis=-1) + 1e-8)
+
+
+def relative_facing(positions: jax.Array) -> jax.Array:
+    """Relative facing of B with respect to A as (cos, sin). [..., 2, F, 22, 3] -> [..., F, 2]."""
+    fa = rep.facing_direction(positions[..., 0, :, :, :])
+    fb = rep.facing_direction(positions[..., 1, :, :, :])
+    cos = jnp.sum(fa * fb, axis=-1)
+    sin = fa[..., 2] * fb[..., 0] - fa[..., 0] * fb[..., 2]
+    return jnp.stack([cos, sin], axis=-1)
+
+
+def _masked_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
+    return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def diffusion_loss(
+    pred: jax.Array,
+    target: jax.Array,
+    t: jax.Array,
+    stats: rep.NormStats,
+    weights: LossWeights = LossWeights(),
+    feature_mask: jax.Array | None = None,
+) -> LossTerms:
+    """InterGen's loss on a batch.
+
+    Args:
+      pred, target: normalised windows [B, 2, F, 262].
+      t: diffusion steps [B].
+      stats: normalisation statistics of the training split.
+      feature_mask: optional [262] or [B, 2, F, 262] validity of the target's features (1 where
+        the source has the feature); masked features add nothing to the MSE.
+    """
+    chex.assert_rank(pred, 4)
+    chex.assert_equal_shape([pred, target])
+    chex.assert_shape(t, (pred.shape[0],))
+    valid = jnp.ones_like(target) if feature_mask is None else jnp.broadcast_to(feature_mask, target.shape)
+    mse = _masked_mean((pred - target) ** 2, valid)
+
+    pos_p = rep.features_to_positions(rep.denormalize(pred, stats))  # [B, 2, F, 22, 3]
+    pos_t = rep.features_to_positions(rep.denormalize(target, stats))
+    geom = (t <= weights.t_max).astype(pred.dtype)  # [B]
+    g_frames = geom[:, None, None]  # broadcast over persons, frames
+    pos_valid = valid[..., rep.POSITIONS].reshape(pos_t.shape).min(axis=-1)  # [B, 2, F, 22]
+
+    vel_p = pos_p[:, :, 1:] - pos_p[:, :, :-1]
+    vel_t = pos_t[:, :, 1:] - pos_t[:, :, :-1]
+    vel_w = g_frames[..., None] * pos_valid[:, :, 1:] * pos_valid[:, :, :-1]
+    velocity = _masked_mean(jnp.sum((vel_p - vel_t) ** 2, axis=-1), vel_w)
+
+    bone_w = g_frames[..., None] * pos_valid[..., _CHILD] * pos_valid[..., _PARENT]
+    bone = _masked_mean((bone_lengths(pos_p) - bone_lengths(pos_t)) ** 2, bone_w)
+
+    # Foot skating: predicted foot velocity where the true window says the foot is planted.
+    contact = rep.denormalize(target, stats)[..., rep.CONTACTS][:, :, :-1] > 0.5  # [B, 2, F-1, 4]
+    foot_vel = vel_p[:, :, :, FOOT_JOINTS]  # [B, 2, F-1, 4, 3]
+    foot_w = contact * g_frames[..., None] * pos_valid[:, :, 1:, FOOT_JOINTS]
+    foot = _masked_mean(jnp.sum(foot_vel**2, axis=-1), foot_w)
+
+    dm_p = cross_distance_map(pos_p)  # [B, F, 22, 22]
+    dm_t = cross_distance_map(pos_t)
+    pv = pos_valid[:, 0, :, :, None] * pos_valid[:, 1, :, None, :]
+    dm_w = (dm_t < weights.distance_map_threshold_m) * geom[:, None, None, None] * pv
+    dmap = _masked_mean((dm_p - dm_t) ** 2, dm_w)
+
+    face_w = jnp.broadcast_to(geom[:, None, None], (pred.shape[0], pred.shape[2], 2))
+    facing = _masked_mean((relative_facing(pos_p) - relative_facing(pos_t)) ** 2, face_w)
+
+    total = (
+        weights.mse * mse
+        + weights.velocity * velocity
+        + weights.bone_length * bone
+        + weights.foot_skating * foot
+        + weights.distance_map * dmap
+        + weights.relative_facing * facing
+    )
+    return LossTerms(total, mse, velocity, bone, foot, dmap, facing)

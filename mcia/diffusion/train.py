@@ -1,0 +1,336 @@
+"""Training of the two-character model: a jit-compiled step, checkpoints, resume, NaN guard.
+
+The step is a pure function ``(state, data, key) -> (state, metrics)``; the Python loop around
+it only logs, validates and checkpoints. The whole training set lives on the device and batches
+are drawn inside the step, so a step is one compiled call.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mcia import checkpoint
+from mcia import representation as rep
+from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser, count_params
+from mcia.diffusion.losses import LossTerms, LossWeights, diffusion_loss
+from mcia.diffusion.schedule import Schedule, cosine_schedule, q_sample
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on; mirrored one to one on the command line."""
+
+    out: str = "runs/diffusion"
+    bvh_dir: str = "../shared/data/cmu_duets"
+    data_dir: str = "data"
+    window: int = 40
+    stride: int = 5
+    motion_type: str = "salsa"
+    # model
+    width: int = 256
+    blocks: int = 4
+    heads: int = 4
+    ffn: int = 512
+    dropout: float = 0.1
+    # optimisation (SPEC §3)
+    steps: int = 20000
+    batch_size: int = 32
+    lr: float = 1e-4
+    warmup_steps: int = 500
+    weight_decay: float = 2e-5
+    grad_clip: float = 0.5
+    cfg_drop: float = 0.1  # share of samples trained with the null motion type
+    ema_decay: float = 0.999
+    diffusion_steps: int = 1000
+    # bookkeeping
+    log_every: int = 50
+    val_every: int = 500
+    ckpt_every: int = 500
+    val_windows: int = 256
+    seed: int = 0
+
+    def denoiser_config(self, num_motion_types: int = 1) -> DenoiserConfig:
+        return DenoiserConfig(
+            width=self.width,
+            blocks=self.blocks,
+            heads=self.heads,
+            ffn=self.ffn,
+            dropout=self.dropout,
+            max_frames=max(64, self.window),
+            num_motion_types=num_motion_types,
+        )
+
+
+class TrainState(NamedTuple):
+    step: jax.Array
+    params: Any
+    ema_params: Any
+    opt_state: Any
+    key: jax.Array
+
+
+def learning_rate(config: TrainConfig) -> optax.Schedule:
+    """Linear warm-up to ``lr``, then cosine decay to 1 % of it at ``steps``."""
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=config.lr,
+        warmup_steps=max(1, config.warmup_steps),
+        decay_steps=max(config.steps, config.warmup_steps + 1),
+        end_value=config.lr * 0.01,
+    )
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """AdamW with warm-up and cosine decay, gradient-norm clipping (SPEC §3)."""
+    return optax.chain(
+        optax.clip_by_global_norm(config.grad_clip),
+        optax.adamw(learning_rate(config), weight_decay=config.weight_decay),
+    )
+
+
+def init_state(config: TrainConfig, model: InteractionDenoiser, key: jax.Array) -> TrainState:
+    k_init, k_run = jax.random.split(key)
+    x = jnp.zeros((1, 2, config.window, rep.FEATURE_DIM), jnp.float32)
+    params = model.init(k_init, x, jnp.zeros((1,), jnp.int32), jnp.zeros((1,), jnp.int32), deterministic=True)
+    opt_state = make_optimizer(config).init(params)
+    return TrainState(jnp.zeros((), jnp.int32), params, params, opt_state, k_run)
+
+
+def make_train_step(
+    config: TrainConfig,
+    model: InteractionDenoiser,
+    schedule: Schedule,
+    stats: rep.NormStats,
+    weights: LossWeights = LossWeights(),
+    motion_type: int = 0,
+    null_type: int = 1,
+):
+    """Returns a jitted ``step(state, data [N, 2, F, 262] un-normalised) -> (state, LossTerms)``."""
+    tx = make_optimizer(config)
+
+    def loss_fn(params, x0, t, noise, types, dropout_key):
+        x_t = q_sample(schedule, x0, t, noise)
+        pred = model.apply(params, x_t, t, types, deterministic=False, rngs={"dropout": dropout_key})
+        terms = diffusion_loss(pred, x0, t, stats, weights)
+        return terms.total, terms
+
+    @jax.jit
+    def step(state: TrainState, data: jax.Array):
+        key, k_idx, k_aug, k_t, k_noise, k_drop, k_cfg = jax.random.split(state.key, 7)
+        idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.shape[0])
+        raw = data[idx]
+        raw = jax.vmap(rep.augment)(jax.random.split(k_aug, config.batch_size), raw)
+        x0 = rep.normalize(raw, stats)
+        t = jax.random.randint(k_t, (config.batch_size,), 0, schedule.betas.shape[0])
+        noise = jax.random.normal(k_noise, x0.shape)
+        drop = jax.random.uniform(k_cfg, (config.batch_size,)) < config.cfg_drop
+        types = jnp.where(drop, null_type, motion_type).astype(jnp.int32)
+        (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, x0, t, noise, types, k_drop
+        )
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        ema = jax.tree_util.tree_map(
+            lambda e, p: config.ema_decay * e + (1.0 - config.ema_decay) * p, state.ema_params, params
+        )
+        return TrainState(state.step + 1, params, ema, opt_state, key), terms
+
+    return step
+
+
+def make_eval_loss(
+    config: TrainConfig,
+    model: InteractionDenoiser,
+    schedule: Schedule,
+    stats: rep.NormStats,
+    weights: LossWeights = LossWeights(),
+    motion_type: int = 0,
+):
+    """A deterministic validation loss: fixed windows, fixed steps spread over [0, T), fixed noise."""
+
+    @jax.jit
+    def eval_loss(params, data: jax.Array, key: jax.Array) -> LossTerms:
+        n = data.shape[0]
+        x0 = rep.normalize(data, stats)
+        t = (jnp.arange(n) * schedule.betas.shape[0] // n).astype(jnp.int32)
+        noise = jax.random.normal(key, x0.shape)
+        x_t = q_sample(schedule, x0, t, noise)
+        pred = model.apply(params, x_t, t, jnp.full((n,), motion_type, jnp.int32), deterministic=True)
+        return diffusion_loss(pred, x0, t, stats, weights)
+
+    return eval_loss
+
+
+CSV_FIELDS = ["step", "loss", "mse", "velocity", "bone_length", "foot_skating", "distance_map",
+              "relative_facing", "val_loss", "val_mse", "lr", "seconds"]
+
+
+def _read_log(path: Path, upto_step: int) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= upto_step]
+    return rows
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _plot_log(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.array([int(r["step"]) for r in rows])
+    loss = np.array([float(r["loss"]) for r in rows])
+    val = [(int(r["step"]), float(r["val_loss"])) for r in rows if r["val_loss"] not in ("", None)]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, loss, label="train loss", lw=1)
+    if val:
+        ax.plot(*zip(*val), "o-", label="validation loss (held-out pairs)")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _finite(tree) -> bool:
+    return bool(all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)))
+
+
+def train(
+    config: TrainConfig,
+    train_data: np.ndarray,
+    val_data: np.ndarray,
+    stats: rep.NormStats,
+    motion_types: tuple[str, ...] = ("salsa",),
+    extra_meta: dict | None = None,
+    progress: bool = True,
+    weights: LossWeights = LossWeights(),
+) -> dict:
+    """Train (or resume) in ``config.out``; returns the final record.
+
+    Files in ``config.out``: ``checkpoint.msgpack`` (last good state), ``log.csv``,
+    ``loss.png``, ``model.msgpack`` (EMA parameters + stats + config, what sampling loads).
+    """
+    from tqdm import tqdm
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if config.motion_type not in motion_types:
+        raise ValueError(f"motion type {config.motion_type!r} not in {motion_types}")
+    model_config = config.denoiser_config(len(motion_types))
+    model = InteractionDenoiser(model_config)
+    schedule = cosine_schedule(config.diffusion_steps)
+    motion_index = motion_types.index(config.motion_type)
+    null_index = len(motion_types)
+    stats = rep.NormStats(jnp.asarray(stats.mean, jnp.float32), jnp.asarray(stats.std, jnp.float32))
+
+    state = init_state(config, model, jax.random.PRNGKey(config.seed))
+    ckpt_path = out / "checkpoint.msgpack"
+    log_path = out / "log.csv"
+    rows: list[dict] = []
+    if ckpt_path.exists():
+        state, meta = checkpoint.load(ckpt_path, state)
+        if meta.get("model") != dataclasses.asdict(model_config):
+            raise ValueError(f"{ckpt_path}: checkpoint is of another model config {meta.get('model')}")
+        rows = _read_log(log_path, int(state.step))
+        print(f"resuming from {ckpt_path} at step {int(state.step)}")
+    step_fn = make_train_step(config, model, schedule, stats, weights, motion_index, null_index)
+    eval_fn = make_eval_loss(config, model, schedule, stats, weights, motion_index)
+    data = jnp.asarray(train_data, jnp.float32)
+    val = None
+    if len(val_data):
+        sel = np.linspace(0, len(val_data) - 1, min(config.val_windows, len(val_data))).astype(int)
+        val = jnp.asarray(val_data[sel], jnp.float32)
+    val_key = jax.random.PRNGKey(12345)
+
+    def meta_for(step: int) -> dict:
+        return {
+            "step": step,
+            "model": dataclasses.asdict(model_config),
+            "train_config": dataclasses.asdict(config),
+            "motion_types": list(motion_types),
+            **(extra_meta or {}),
+        }
+
+    def save_model(step: int, last_row: dict | None):
+        tree = {"params": state.ema_params, "stats": {"mean": stats.mean, "std": stats.std}}
+        meta = meta_for(step)
+        if last_row:
+            meta["final"] = {k: last_row[k] for k in ("loss", "val_loss") if k in last_row}
+        checkpoint.save(out / "model.msgpack", tree, meta)
+
+    start = int(state.step)
+    t0 = time.time() - (float(rows[-1]["seconds"]) if rows else 0.0)
+    last_good = state
+    bar = tqdm(total=config.steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
+    acc: list[LossTerms] = []
+    lr_schedule = learning_rate(config)
+    compile_t = time.time()
+    for s in range(start, config.steps):
+        state, terms = step_fn(state, data)
+        if s == start:
+            jax.block_until_ready(terms.total)
+            compile_seconds = time.time() - compile_t
+            bar.write(f"compiled train step in {compile_seconds:.1f}s "
+                      f"({count_params(state.params) / 1e6:.2f}M parameters)")
+        acc.append(terms)
+        step = s + 1
+        if step % config.log_every == 0 or step == config.steps:
+            mean = jax.tree_util.tree_map(lambda *x: float(np.mean(np.asarray(x))), *acc)
+            acc = []
+            if not math.isfinite(mean.total) or not _finite(state.params):
+                bar.close()
+                raise FloatingPointError(
+                    f"loss became {mean.total} between steps {step - config.log_every} and {step}; "
+                    f"stopped, the last good checkpoint at step {int(last_good.step)} is kept in {ckpt_path}"
+                )
+            row = {"step": step, "loss": mean.total, "mse": mean.mse, "velocity": mean.velocity,
+                   "bone_length": mean.bone_length, "foot_skating": mean.foot_skating,
+                   "distance_map": mean.distance_map, "relative_facing": mean.relative_facing,
+                   "val_loss": "", "val_mse": "", "lr": float(lr_schedule(step)),
+                   "seconds": round(time.time() - t0, 2)}
+            if val is not None and (step % config.val_every == 0 or step == config.steps):
+                vt = eval_fn(state.ema_params, val, val_key)
+                row["val_loss"], row["val_mse"] = float(vt.total), float(vt.mse)
+            rows.append(row)
+            bar.set_postfix(loss=f"{mean.total:.4f}", val=row["val_loss"] and f"{row['val_loss']:.4f}")
+            last_good = state
+        bar.update(1)
+        if step % config.ckpt_every == 0 or step == config.steps:
+            if _finite(state.params):
+                checkpoint.save(ckpt_path, state, meta_for(step))
+                _write_log(log_path, rows)
+                save_model(step, rows[-1] if rows else None)
+                if len(rows) > 1:
+                    _plot_log(rows, out / "loss.png")
+    bar.close()
+    record = {"steps": int(state.step), "parameters": count_params(state.params)}
+    if rows:
+        record["final_loss"] = rows[-1]["loss"]
+        vals = [r for r in rows if r["val_loss"] != ""]
+        if vals:
+            record["final_val_loss"] = vals[-1]["val_loss"]
+    (out / "record.json").write_text(json.dumps(record, indent=2))
+    return record

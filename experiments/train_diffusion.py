@@ -1,0 +1,38 @@
+"""Train the two-character diffusion model on the CMU duets (or resume it).
+
+    python -m experiments.train_diffusion [--out runs/diffusion] [--steps 20000] [--width 256] ...
+
+Every field of ``mcia.diffusion.train.TrainConfig`` is a flag. Stop it at any time; run the same
+command again and it continues from the last checkpoint (step count and curve continue).
+"""
+
+from __future__ import annotations
+
+import json
+
+from mcia.cli import parse_config, run_main
+from mcia.data.dataset import DatasetConfig, prepare
+from mcia.diffusion.train import TrainConfig, train
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(TrainConfig, argv, description=__doc__)
+    dataset, path, _ = prepare(
+        DatasetConfig(bvh_dir=config.bvh_dir, out=config.data_dir, window=config.window, stride=config.stride)
+    )
+    print(f"dataset {path}: {dataset.meta['train_windows']} train / {dataset.meta['test_windows']} "
+          f"held-out windows (held-out pairs {dataset.meta['test_pairs']})")
+    record = train(
+        config,
+        dataset.train,
+        dataset.test,
+        dataset.stats,
+        motion_types=(config.motion_type,),
+        extra_meta={"data": dataset.meta},
+    )
+    print(json.dumps(record))
+    return record
+
+
+if __name__ == "__main__":
+    run_main(main)

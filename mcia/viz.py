@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import animation  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
+from PIL import Image  # noqa: E402
 
 from mcia.data.skeleton import BONES, NUM_JOINTS  # noqa: E402
 
@@ -199,6 +200,24 @@ def _figure_size(width: float, height: float, long_side: float) -> tuple[float, 
     return (long_side, long_side * aspect) if aspect <= 1 else (long_side / aspect, long_side)
 
 
+def _gif_palette(colors: np.ndarray, levels: int = 24) -> Image.Image | None:
+    """A fixed GIF palette: ramps from white to each drawn colour and to black (``colors [K, 3]``).
+
+    Figures are flat colours anti-aliased against white, so these ramps hold almost every pixel;
+    mapping each frame onto them is ~50x cheaper than Pillow's per-frame adaptive quantisation,
+    which otherwise dominates the render time. ``None`` (adaptive) when the colours do not fit.
+    """
+    ramps = max(1, min(levels, 255 // (len(colors) + 1)))
+    if ramps < 6:
+        return None
+    weights = np.linspace(0.0, 1.0, ramps)[:, None]
+    table = [1.0 - (1.0 - c) * weights for c in np.concatenate([colors, np.zeros((1, 3))])]
+    table = np.concatenate([*table, np.linspace(0, 1, 256 - ramps * (len(colors) + 1))[:, None].repeat(3, 1)])
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(np.round(255 * table).astype(np.uint8).ravel().tolist())
+    return palette
+
+
 def _smooth(track: np.ndarray, window: int) -> np.ndarray:
     """Moving average along axis 0 with edge padding, so the camera does not jitter."""
     if window <= 1 or len(track) <= 1:
@@ -288,24 +307,39 @@ def animate(
         fig.text(0.02, 0.97, title, ha="left", va="top", fontsize=10)
     clock = fig.text(0.98, 0.02, "", ha="right", va="bottom", fontsize=8, color="0.4")
 
+    def draw(t: int) -> None:
+        order = np.argsort(depth[:, t, 0])  # far characters first
+        for rank, n in enumerate(order):
+            skeletons[n].set_segments(_bones(screen[n, t]))
+            skeletons[n].set_color(rgba[t, n])
+            skeletons[n].set_zorder(2 + 2 * rank)
+            heads[n].set_data([screen[n, t, _HEAD, 0]], [screen[n, t, _HEAD, 1]])
+            heads[n].set_color(rgba[t, n])
+            heads[n].set_zorder(3 + 2 * rank)
+        ax.set_xlim(centre[t, 0] - half[0], centre[t, 0] + half[0])
+        ax.set_ylim(centre[t, 1] - half[1], centre[t, 1] + half[1])
+        clock.set_text(f"{shown[t] / fps:5.2f} s")
+
     if path.suffix.lower() == ".mp4":
         writer = animation.FFMpegWriter(fps=fps / stride)
+        with writer.saving(fig, str(path), dpi):
+            for t in range(len(shown)):
+                draw(t)
+                writer.grab_frame()
     else:
-        writer = animation.PillowWriter(fps=fps / stride)
-    with writer.saving(fig, str(path), dpi):
+        palette = _gif_palette(np.unique(rgba[..., :3].reshape(-1, 3), axis=0))
+        images = []
         for t in range(len(shown)):
-            order = np.argsort(depth[:, t, 0])  # far characters first
-            for rank, n in enumerate(order):
-                skeletons[n].set_segments(_bones(screen[n, t]))
-                skeletons[n].set_color(rgba[t, n])
-                skeletons[n].set_zorder(2 + 2 * rank)
-                heads[n].set_data([screen[n, t, _HEAD, 0]], [screen[n, t, _HEAD, 1]])
-                heads[n].set_color(rgba[t, n])
-                heads[n].set_zorder(3 + 2 * rank)
-            ax.set_xlim(centre[t, 0] - half[0], centre[t, 0] + half[0])
-            ax.set_ylim(centre[t, 1] - half[1], centre[t, 1] + half[1])
-            clock.set_text(f"{shown[t] / fps:5.2f} s")
-            writer.grab_frame()
+            draw(t)
+            fig.canvas.draw()
+            frame = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+            images.append(
+                frame.quantize(palette=palette, dither=Image.Dither.NONE) if palette is not None else frame
+            )
+        # GIF times are centiseconds: round the clock, not each frame, so 30 fps stays 30 fps.
+        clock_cs = np.round(np.arange(len(images) + 1) * 100 * stride / fps)
+        durations = (10 * np.maximum(np.diff(clock_cs), 1)).astype(int).tolist()
+        images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0)
     plt.close(fig)
     return path
 

@@ -50,6 +50,23 @@ def test_animate_gif_has_every_frame(tmp_path):
     assert out == tmp_path / "scene.gif" and out.stat().st_size > 0
     with Image.open(out) as gif:
         assert gif.n_frames == 8
+        first = np.asarray(gif.convert("RGB"), dtype=np.float64) / 255
+        durations = [gif.info["duration"]]
+        for f in range(1, 8):
+            gif.seek(f)
+            durations.append(gif.info["duration"])
+        last = np.asarray(gif.convert("RGB"), dtype=np.float64) / 255
+    assert 8 * 1000 / 30 - 10 <= sum(durations) <= 8 * 1000 / 30 + 10  # real time at 30 fps
+
+    def shows(image, color):
+        return np.sum(np.abs(image - color).max(-1) < 0.06) > 50
+
+    # Pairs (0, 1), (2, 3) first, then (0, 3), (1, 2) in two colours no pair had before.
+    rgba = viz.partner_colors(PAIRS)
+    assert shows(first, rgba[0, 0, :3]) and shows(first, rgba[0, 2, :3])
+    assert not shows(first, rgba[7, 0, :3]) and not shows(first, rgba[7, 1, :3])
+    assert shows(last, rgba[7, 0, :3]) and shows(last, rgba[7, 1, :3])
+    assert not shows(last, rgba[0, 0, :3]) and not shows(last, rgba[0, 2, :3])
 
 
 def test_animate_max_frames_and_stride(tmp_path):

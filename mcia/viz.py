@@ -210,11 +210,13 @@ def _gif_palette(colors: np.ndarray, levels: int = 24) -> Image.Image | None:
     ramps = max(1, min(levels, 255 // (len(colors) + 1)))
     if ramps < 6:
         return None
-    weights = np.linspace(0.0, 1.0, ramps)[:, None]
+    # Pillow maps each 8-level box of RGB space to one entry, so near-whites would take the
+    # white background's place: start the ramps clearly off white.
+    weights = np.linspace(0.12, 1.0, ramps)[:, None]
     table = [1.0 - (1.0 - c) * weights for c in np.concatenate([colors, np.zeros((1, 3))])]
-    table = np.concatenate([*table, np.linspace(0, 1, 256 - ramps * (len(colors) + 1))[:, None].repeat(3, 1)])
+    table = np.unique(np.round(255 * np.concatenate([np.ones((1, 3)), *table])).astype(np.uint8), axis=0)
     palette = Image.new("P", (1, 1))
-    palette.putpalette(np.round(255 * table).astype(np.uint8).ravel().tolist())
+    palette.putpalette(table.ravel().tolist())
     return palette
 
 

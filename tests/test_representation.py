@@ -7,12 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from absl.testing import absltest, parameterized  # noqa: F401  (chex.TestCase builds on absl)
+from absl.testing import absltest
 
 from mcia import representation as rep
 from mcia.data.skeleton import BONES, FOOT_JOINTS, NUM_JOINTS, PELVIS, SMPL_PARENTS
 
-jax.config.update("jax_enable_x64", False)
 
 # Rest offsets (metres) of a left/right-symmetric SMPL-like figure facing +Z, left at +X.
 _HALF = {

@@ -283,7 +283,7 @@ def train(
 
     start = int(state.step)
     t0 = time.time() - (float(rows[-1]["seconds"]) if rows else 0.0)
-    last_good = state
+    saved_step = start if ckpt_path.exists() else None
     bar = tqdm(total=config.steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
     acc: list[LossTerms] = []
     lr_schedule = learning_rate(config)
@@ -304,7 +304,8 @@ def train(
                 bar.close()
                 raise FloatingPointError(
                     f"loss became {mean.total} between steps {step - config.log_every} and {step}; "
-                    f"stopped, the last good checkpoint at step {int(last_good.step)} is kept in {ckpt_path}"
+                    + (f"stopped, the last good checkpoint at step {saved_step} is kept in {ckpt_path}"
+                    if saved_step is not None else "stopped before any checkpoint was written")
                 )
             row = {"step": step, "loss": mean.total, "mse": mean.mse, "velocity": mean.velocity,
                    "bone_length": mean.bone_length, "foot_skating": mean.foot_skating,
@@ -316,11 +317,11 @@ def train(
                 row["val_loss"], row["val_mse"] = float(vt.total), float(vt.mse)
             rows.append(row)
             bar.set_postfix(loss=f"{mean.total:.4f}", val=row["val_loss"] and f"{row['val_loss']:.4f}")
-            last_good = state
         bar.update(1)
         if step % config.ckpt_every == 0 or step == config.steps:
             if _finite(state.params):
                 checkpoint.save(ckpt_path, state, meta_for(step))
+                saved_step = step
                 _write_log(log_path, rows)
                 save_model(step, rows[-1] if rows else None)
                 if len(rows) > 1:

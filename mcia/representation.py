@@ -415,6 +415,21 @@ def transform_features(features: jax.Array, frame: CanonicalFrame) -> jax.Array:
     )
 
 
+def inverse_frame(frame: CanonicalFrame) -> CanonicalFrame:
+    """The frame whose ``to_canonical`` is ``to_world(., frame)``: yaw ``-a``, origin
+    ``-R_y(-a) o``, so that ``transform_features(f, inverse_frame(frame))`` takes canonical
+    features back to the world."""
+    yaw = jnp.asarray(frame.yaw)
+    origin = -rotate_y(_ground(jnp.asarray(frame.origin)), -yaw)
+    return CanonicalFrame(yaw=-yaw, origin=origin)
+
+
+def features_to_world(features: jax.Array, frame: CanonicalFrame) -> jax.Array:
+    """Canonical features ``[..., frames, 262]`` -> the same in the world (inverse of
+    ``transform_features(., frame)``)."""
+    return transform_features(features, inverse_frame(frame))
+
+
 def swap_persons(features: jax.Array) -> jax.Array:
     """``[..., 2, frames, 262]``: B becomes A, and the window is re-canonicalised to the new A
     (its pelvis at the xz origin at frame 0, facing +Z). Swapping twice gives back a

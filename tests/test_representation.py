@@ -298,3 +298,10 @@ class AugmentTest(chex.TestCase):
 
 if __name__ == "__main__":
     absltest.main()
+
+
+def test_features_to_world_inverts_transform_features():
+    feats = jax.random.normal(jax.random.PRNGKey(3), (2, 6, rep.FEATURE_DIM))
+    frame = rep.CanonicalFrame(jnp.array(0.7), jnp.array([1.0, 0.0, -2.0]))
+    back = jax.jit(rep.features_to_world)(rep.transform_features(feats, frame), frame)
+    np.testing.assert_allclose(np.asarray(back), np.asarray(feats), atol=1e-5)

@@ -7,17 +7,33 @@ from mcia.diffusion.denoiser import (
     flops_per_forward,
     init_params,
 )
+from mcia.diffusion.sampler import (
+    SamplerConfig,
+    guide,
+    inpaint,
+    make_denoise_fn,
+    make_sampler,
+    predict_x0,
+    sample,
+)
 from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps, q_sample
 
 __all__ = [
     "DenoiserConfig",
     "InteractionDenoiser",
+    "SamplerConfig",
     "Schedule",
     "count_params",
     "cosine_schedule",
     "ddim_step",
     "ddim_timesteps",
     "flops_per_forward",
+    "guide",
     "init_params",
+    "inpaint",
+    "make_denoise_fn",
+    "make_sampler",
+    "predict_x0",
     "q_sample",
+    "sample",
 ]

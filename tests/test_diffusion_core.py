@@ -1,0 +1,341 @@
+"""Schedule, cooperative denoiser and DDIM sampler (SPEC §3), on tiny models and few frames."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcia.diffusion import (
+    DenoiserConfig,
+    InteractionDenoiser,
+    SamplerConfig,
+    count_params,
+    cosine_schedule,
+    ddim_step,
+    ddim_timesteps,
+    flops_per_forward,
+    init_params,
+    make_denoise_fn,
+    make_sampler,
+    q_sample,
+    sample,
+)
+
+# Every function that runs inside jit later is tested with and without it.
+variants = pytest.mark.parametrize("variant", [lambda f: f, jax.jit], ids=["eager", "jit"])
+
+TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16)
+FRAMES = 12
+D = 262
+
+
+@pytest.fixture(scope="module")
+def schedule():
+    return cosine_schedule()
+
+
+def _perturb(params, key, scale=0.1):
+    """Random non-zero parameters (the zero-initialised ones included), as after training."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(
+        tree, [leaf + scale * jax.random.normal(k, leaf.shape) for leaf, k in zip(leaves, keys)]
+    )
+
+
+@pytest.fixture(scope="module")
+def trained_like():
+    """(model, params) of a tiny denoiser with random (non-zero-init) parameters."""
+    params = _perturb(init_params(TINY, jax.random.PRNGKey(0), FRAMES), jax.random.PRNGKey(1))
+    return InteractionDenoiser(TINY), params
+
+
+# ----------------------------------------------------------------------------------- schedule
+
+
+def test_cosine_schedule_sanity(schedule):
+    acp = np.asarray(schedule.alphas_cumprod)
+    betas = np.asarray(schedule.betas)
+    assert schedule.num_steps == 1000 and acp.shape == (1000,)
+    assert np.all(np.diff(acp) < 0), "alphas_cumprod must decrease"
+    assert np.all((acp > 0) & (acp <= 1))
+    assert np.all((betas > 0) & (betas <= 0.999 + 1e-7)) and betas[-1] == pytest.approx(0.999)
+    np.testing.assert_allclose(acp, np.cumprod(1.0 - betas), rtol=1e-4)
+    np.testing.assert_allclose(schedule.alphas_cumprod_prev[1:], acp[:-1])
+    np.testing.assert_allclose(schedule.sqrt_alphas_cumprod**2 + schedule.sqrt_one_minus_alphas_cumprod**2, 1.0, rtol=1e-5)
+    assert acp[0] > 0.9999 and acp[-1] < 1e-6  # nearly clean at t = 0, nearly pure noise at the end
+    with pytest.raises(ValueError, match="max_beta"):
+        cosine_schedule(max_beta=1.5)
+
+
+@variants
+def test_q_sample(schedule, variant):
+    x0 = jax.random.normal(jax.random.PRNGKey(0), (3, 2, FRAMES, D))
+    noise = jax.random.normal(jax.random.PRNGKey(1), x0.shape)
+    x_t = variant(q_sample)(schedule, x0, jnp.array([0, 500, 999]), noise)
+    chex.assert_shape(x_t, x0.shape)
+    np.testing.assert_allclose(x_t[0], x0[0], atol=0.05)  # t = 0: almost clean
+    np.testing.assert_allclose(x_t[2], noise[2], atol=1e-3)  # t = 999: almost pure noise
+    a, b = schedule.sqrt_alphas_cumprod[500], schedule.sqrt_one_minus_alphas_cumprod[500]
+    np.testing.assert_allclose(x_t[1], a * x0[1] + b * noise[1], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="t must be"):
+        q_sample(schedule, x0, jnp.array([0, 1]), noise)
+
+
+def test_ddim_timesteps():
+    ts = ddim_timesteps(1000, 20)
+    assert ts.shape == (20,) and ts[0] == 999 and ts[-1] == 0
+    assert np.all(np.diff(ts) < 0)
+    gaps = -np.diff(ts)
+    assert gaps.max() - gaps.min() <= 1  # evenly spaced
+    np.testing.assert_array_equal(ddim_timesteps(10, 10), np.arange(9, -1, -1))
+    assert ddim_timesteps(1000, 1).tolist() == [999]
+    with pytest.raises(ValueError, match="num_sample_steps"):
+        ddim_timesteps(10, 11)
+
+
+@variants
+def test_ddim_with_exact_x0_follows_the_forward_process(schedule, variant):
+    """Given the true x0, deterministic DDIM keeps ε fixed: x_{t'} = √ᾱ_{t'} x0 + √(1−ᾱ_{t'}) ε,
+    and the last step (t_prev = −1) returns x0 exactly."""
+    x0 = jax.random.normal(jax.random.PRNGKey(0), (2, FRAMES, D))
+    eps = jax.random.normal(jax.random.PRNGKey(1), x0.shape)
+    deterministic = variant(lambda x, x0, t, t_prev: ddim_step(schedule, x, x0, t, t_prev))
+    stochastic = variant(lambda x, x0, t, t_prev, z: ddim_step(schedule, x, x0, t, t_prev, 1.0, z))
+    ts = ddim_timesteps(1000, 8)
+    x = q_sample(schedule, x0, ts[0], eps)
+    for t, t_prev in zip(ts, list(ts[1:]) + [-1]):
+        x = deterministic(x, x0, t, t_prev)
+        if t_prev >= 0:
+            np.testing.assert_allclose(x, q_sample(schedule, x0, t_prev, eps), atol=2e-4)
+    np.testing.assert_array_equal(x, x0)
+    # Stochastic DDIM still lands exactly on x0; its noise must be given.
+    z = jax.random.normal(jax.random.PRNGKey(2), x0.shape)
+    np.testing.assert_array_equal(stochastic(x, x0, 0, -1, z), x0)
+    x_mid = stochastic(q_sample(schedule, x0, 500, eps), x0, 500, 250, z)
+    assert not np.allclose(x_mid, q_sample(schedule, x0, 250, eps), atol=1e-3)
+    with pytest.raises(ValueError, match="noise"):
+        ddim_step(schedule, x, x0, 500, 250, eta=1.0)
+
+
+# ----------------------------------------------------------------------------------- denoiser
+
+
+def _inputs(batch=3, frames=FRAMES, seed=0):
+    x = jax.random.normal(jax.random.PRNGKey(seed), (batch, 2, frames, D))
+    t = jnp.array([999, 400, 3][:batch] + [0] * max(0, batch - 3), jnp.int32)
+    c = jnp.arange(batch, dtype=jnp.int32) % (TINY.num_motion_types + 1)
+    return x, t, c
+
+
+@variants
+def test_denoiser_shape_and_zero_output_at_init(variant):
+    model = InteractionDenoiser(TINY)
+    params = init_params(TINY, jax.random.PRNGKey(0), FRAMES)
+    x, t, c = _inputs()
+    out = variant(lambda p, x, t, c: model.apply(p, x, t, c, deterministic=True))(params, x, t, c)
+    chex.assert_shape(out, (3, 2, FRAMES, D))
+    np.testing.assert_array_equal(out, 0.0)  # zero-initialised output projection
+    assert params["params"]["motion_type"]["embedding"].shape == (TINY.num_motion_types + 1, TINY.width)
+    with pytest.raises(ValueError, match="262"):
+        model.apply(params, jnp.zeros((1, 2, FRAMES, 10)), t[:1], c[:1])
+    with pytest.raises(ValueError, match="max_frames"):
+        model.apply(params, jnp.zeros((1, 2, 17, D)), t[:1], c[:1])
+
+
+@variants
+def test_denoiser_is_person_symmetric(trained_like, variant):
+    model, params = trained_like
+    x, t, c = _inputs()
+    apply = variant(lambda p, x, t, c: model.apply(p, x, t, c, deterministic=True))
+    out = apply(params, x, t, c)
+    swapped = apply(params, x[:, ::-1], t, c)
+    assert float(jnp.abs(out).mean()) > 1e-2  # not trivially zero
+    np.testing.assert_allclose(swapped, out[:, ::-1], atol=1e-5)
+    # ...and the persons do interact: changing person 1 changes person 0's prediction.
+    poked = apply(params, x.at[:, 1].add(1.0), t, c)
+    assert not np.allclose(poked[:, 0], out[:, 0], atol=1e-4)
+    # Condition and timestep matter; the learned positional table is symmetric too.
+    assert not np.allclose(apply(params, x, t, (c + 1) % 3), out, atol=1e-4)
+    assert not np.allclose(apply(params, x, t[::-1], c), out, atol=1e-4)
+    learned = dataclasses.replace(TINY, positional="learned")
+    p_l = _perturb(init_params(learned, jax.random.PRNGKey(3), FRAMES), jax.random.PRNGKey(4))
+    m_l = InteractionDenoiser(learned)
+    np.testing.assert_allclose(
+        m_l.apply(p_l, x[:, ::-1], t, c), m_l.apply(p_l, x, t, c)[:, ::-1], atol=1e-5
+    )
+
+
+def test_denoiser_dropout_uses_its_rng(trained_like):
+    model, params = trained_like
+    x, t, c = _inputs()
+    train = lambda k: model.apply(params, x, t, c, deterministic=False, rngs={"dropout": k})  # noqa: E731
+    np.testing.assert_array_equal(train(jax.random.PRNGKey(0)), train(jax.random.PRNGKey(0)))
+    assert not np.allclose(train(jax.random.PRNGKey(0)), train(jax.random.PRNGKey(1)))
+    assert not np.allclose(train(jax.random.PRNGKey(0)), model.apply(params, x, t, c, deterministic=True))
+
+
+def test_param_count_and_flops():
+    params = init_params(TINY, jax.random.PRNGKey(0), FRAMES)
+    w, f, ffn = TINY.width, TINY.ffn, TINY.feature_dim
+    dense = lambda i, o: i * o + o  # noqa: E731
+    block = 4 * dense(w, 2 * w) + dense(w, 3 * w) + 3 * dense(w, w) + dense(w, 2 * w) + dense(w, ffn) + dense(ffn, w)
+    expected = (
+        dense(w, w) + dense(w, w) + 3 * w  # timestep MLP, motion-type table
+        + dense(f, w) + TINY.blocks * block + dense(w, 2 * w) + dense(w, f)
+    )
+    assert count_params(params) == expected
+    # The analytic matmul count agrees with XLA's own count (which adds the elementwise work).
+    model = InteractionDenoiser(TINY)
+    x, t, c = _inputs(batch=1)
+    analysis = jax.jit(lambda p: model.apply(p, x, t, c)).lower(params).compile().cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
+    ratio = flops_per_forward(TINY, FRAMES) / analysis["flops"]
+    assert 0.85 < ratio <= 1.0, ratio
+    big = DenoiserConfig.intergen_preset()
+    assert (big.width, big.blocks, big.heads, big.ffn) == (1024, 8, 8, 2048)
+    assert flops_per_forward(big, 40) > 20 * flops_per_forward(DenoiserConfig(), 40)
+    with pytest.raises(ValueError, match="divisible"):
+        DenoiserConfig(width=30, heads=4)
+
+
+# ----------------------------------------------------------------------------------- sampler
+
+
+def _window(seed=0, observed_frames=4):
+    observed = jax.random.normal(jax.random.PRNGKey(100 + seed), (2, FRAMES, D))
+    mask = jnp.zeros((2, FRAMES, 1)).at[:, :observed_frames].set(1.0)
+    return observed, mask
+
+
+FAST = SamplerConfig(num_steps=6)
+
+
+def test_sampler_inpaints_observed_frames_exactly(trained_like):
+    model, params = trained_like
+    observed, mask = _window()
+    # Garbage (NaN) where unobserved must not leak; person 1 is a virtual partner (nothing observed).
+    mask = mask.at[1].set(0.0)
+    garbage = jnp.where(mask > 0, observed, jnp.nan)
+    x0 = jax.jit(lambda k, o, m: sample(make_denoise_fn(model, params), k, o, m, FAST, 0))(
+        jax.random.PRNGKey(0), garbage, mask
+    )
+    chex.assert_shape(x0, (2, FRAMES, D))
+    chex.assert_tree_all_finite(x0)
+    np.testing.assert_array_equal(x0[0, :4], observed[0, :4])
+    assert not np.allclose(x0[0, 4:], observed[0, 4:], atol=0.1)
+    # A full-shape mask works the same as the broadcast one.
+    full = jnp.broadcast_to(mask, observed.shape)
+    x0_full = sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), garbage, full, FAST, 0)
+    np.testing.assert_allclose(x0_full, x0, atol=1e-5)
+    with pytest.raises(ValueError, match="mask"):
+        sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed, jnp.ones((3, FRAMES, 1)), FAST, 0)
+    with pytest.raises(ValueError, match="observed"):
+        sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed[0], mask[0], FAST, 0)
+
+
+def test_sampler_deterministic_per_key_and_vmap_equals_loop(trained_like):
+    model, params = trained_like
+    sampler = make_sampler(model, params, FAST)
+    observed, mask = _window()
+    a = sampler(jax.random.PRNGKey(0), observed, mask, 1)
+    np.testing.assert_array_equal(a, sampler(jax.random.PRNGKey(0), observed, mask, 1))
+    assert not np.allclose(a[:, 4:], sampler(jax.random.PRNGKey(1), observed, mask, 1)[:, 4:], atol=1e-3)
+
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    obs = jnp.stack([_window(s)[0] for s in range(3)])
+    masks = jnp.stack([mask, mask, jnp.zeros_like(mask)])  # the last group: nothing observed
+    types = jnp.array([0, 1, 0])
+    denoise = make_denoise_fn(model, params)
+    batched = jax.jit(jax.vmap(lambda k, o, m, c: sample(denoise, k, o, m, FAST, c)))(keys, obs, masks, types)
+    looped = jnp.stack([sampler(keys[i], obs[i], masks[i], types[i]) for i in range(3)])
+    np.testing.assert_allclose(batched, looped, atol=1e-4)
+
+
+def test_sampler_stochastic_eta(trained_like):
+    model, params = trained_like
+    observed, mask = _window()
+    noisy = dataclasses.replace(FAST, eta=1.0)
+    a = make_sampler(model, params, noisy)(jax.random.PRNGKey(0), observed, mask, 0)
+    b = make_sampler(model, params, FAST)(jax.random.PRNGKey(0), observed, mask, 0)
+    chex.assert_tree_all_finite(a)
+    np.testing.assert_array_equal(a[:, :4], observed[:, :4])
+    assert not np.allclose(a, b, atol=1e-3)
+
+
+def test_guidance_pulls_toward_target(trained_like):
+    """J = −‖x0 − target‖²: guided samples end nearer the target than unguided ones, more so
+    with a larger scale; the observed frames stay exactly as given."""
+    model, params = trained_like
+    observed, mask = _window()
+    target = jnp.full(observed.shape, 2.0)
+    pull = lambda x0: -jnp.sum((x0 - target) ** 2)  # noqa: E731
+    draw = jax.jit(
+        lambda s: sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed, mask,
+                         SamplerConfig(num_steps=6, guidance_scale=s), 0, guidance_fn=pull)
+    )  # the scale is traced, so all three draws share one compilation
+    dist = lambda x: float(jnp.linalg.norm((x - target)[:, 4:]))  # noqa: E731
+    free, mild, strong = (draw(jnp.float32(s)) for s in (0.0, 0.1, 0.25))
+    assert dist(strong) < dist(mild) < 0.9 * dist(free)
+    assert dist(strong) < 0.6 * dist(free)
+    np.testing.assert_array_equal(strong[:, :4], observed[:, :4])
+
+
+def test_classifier_free_guidance_combines_conditional_and_null():
+    """A denoiser that predicts a constant per motion type: x0 = u + s (c − u) exactly."""
+    levels = jnp.array([1.0, -2.0, 0.5])  # types 0, 1 and the null type 2
+    calls = []
+
+    def denoise(x, t, c):
+        calls.append(x.shape[0])
+        return jnp.broadcast_to(levels[c][:, None, None, None], x.shape)
+
+    observed, mask = _window()
+    config = SamplerConfig(num_steps=4, cfg_scale=3.0)
+    x0 = jax.jit(lambda k: sample(denoise, k, observed, 0.0 * mask, config, 1, null_motion_type=2))(
+        jax.random.PRNGKey(0)
+    )
+    np.testing.assert_allclose(x0, 0.5 + 3.0 * (-2.0 - 0.5), rtol=1e-5)
+    assert calls == [2]  # one traced, batched call of the network per step (inside the scan)
+    with pytest.raises(ValueError, match="null_motion_type"):
+        sample(denoise, jax.random.PRNGKey(0), observed, mask, config, 1)
+
+
+def test_sampler_matches_ddim_on_gaussian_data(schedule):
+    """With the exact posterior-mean denoiser for data ~ N(μ, σ²), each DDIM step is affine, so a
+    sample is ``gain · z + offset`` for the initial noise z; the sampler must reproduce the gain
+    and offset of an independent float64 recursion (checks noise, timesteps and coefficients).
+    More steps bring the gain to σ (DDIM's discretisation shrinks it with few steps)."""
+    mu, sigma = 0.7, 0.3
+    acp = schedule.alphas_cumprod
+
+    def denoise(x, t, c):
+        a = acp[t][:, None, None, None]
+        gain = jnp.sqrt(a) * sigma**2 / (a * sigma**2 + 1.0 - a)
+        return mu + gain * (x - jnp.sqrt(a) * mu)
+
+    def affine_map(num_steps):
+        acp64 = np.asarray(acp, np.float64)
+        ts = ddim_timesteps(1000, num_steps)
+        gain, offset = 1.0, 0.0
+        for t, t_prev in zip(ts, list(ts[1:]) + [-1]):
+            a, a_prev = acp64[t], (1.0 if t_prev < 0 else acp64[t_prev])
+            k = np.sqrt(a) * sigma**2 / (a * sigma**2 + 1.0 - a)
+            x0 = (k * gain, mu - k * np.sqrt(a) * mu + k * offset)
+            eps = ((gain - np.sqrt(a) * x0[0]) / np.sqrt(1 - a), (offset - np.sqrt(a) * x0[1]) / np.sqrt(1 - a))
+            gain = np.sqrt(a_prev) * x0[0] + np.sqrt(1 - a_prev) * eps[0]
+            offset = np.sqrt(a_prev) * x0[1] + np.sqrt(1 - a_prev) * eps[1]
+        return gain, offset
+
+    observed = jnp.zeros((2, 4, D))
+    key = jax.random.PRNGKey(0)
+    draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, SamplerConfig(num_steps=20), 0))(key)
+    z = jax.random.normal(jax.random.split(key)[0], observed.shape)  # the sampler's initial noise
+    gain, offset = affine_map(20)
+    np.testing.assert_allclose(draw, gain * z + offset, atol=2e-4)
+    assert abs(affine_map(1000)[0] - sigma) < 1e-3 and abs(affine_map(1000)[1] - mu) < 1e-3

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcia.data import bvh, cmu
+from mcia.data import bvh, cmu, interhuman
 from mcia.data.skeleton import FPS, SMPL_PARENTS
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -206,3 +206,82 @@ def test_load_person_interpolates_non_integer_rate(tmp_path):
     np.testing.assert_allclose(positions[2, 0], hips[3], atol=1e-6)
     assert np.all(np.minimum(hips[1], hips[2]) - 1e-9 <= positions[1, 0]) and np.all(positions[1, 0] <= np.maximum(hips[1], hips[2]) + 1e-9)
     np.testing.assert_allclose(positions[1, 0], hips[1] + 0.5 * (hips[2] - hips[1]), atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# InterHuman format, on tiny files written here
+
+
+def _random_rotations(rng, shape) -> np.ndarray:
+    return bvh.euler_to_matrix(rng.uniform(-80, 80, shape + (3,)), "ZXY")
+
+
+def _interhuman_file(rng, frames: int, y_up: np.ndarray, local: np.ndarray, columns: int = 492) -> np.ndarray:
+    """A person file from y-up positions ``[F, 22, 3]`` and local rotations ``[F, 21, 3, 3]``."""
+    data = rng.normal(size=(frames, columns))  # unused joints and hand rotations: noise
+    z_up = y_up @ interhuman.Z_UP_TO_Y_UP  # inverse of the loader's (x, y, z) -> (x, z, -y)
+    data[:, :66] = z_up.reshape(frames, 66)
+    six = interhuman.matrix_to_rotation_6d(local)
+    six[..., 3:] = 2.0 * six[..., 3:] + 0.3 * six[..., :3]  # not orthonormal: Gram-Schmidt fixes it
+    data[:, 186:312] = six.reshape(frames, 126)
+    return data.astype(np.float32)
+
+
+@pytest.fixture()
+def interhuman_root(tmp_path):
+    rng = np.random.default_rng(0)
+    truth = {}
+    for name, frames in [("1", 7), ("2", 5)]:
+        for person in ("person1", "person2"):
+            y_up = rng.normal(size=(frames, 22, 3)) + [0.0, 1.0, 0.0]
+            local = _random_rotations(rng, (frames, 21))
+            folder = tmp_path / "motions_processed" / person
+            folder.mkdir(parents=True, exist_ok=True)
+            np.save(folder / f"{name}.npy", _interhuman_file(rng, frames, y_up, local))
+            truth[name, person] = (y_up, local)
+    return tmp_path, truth
+
+
+def test_interhuman_tiny_files(interhuman_root):
+    root, truth = interhuman_root
+    pairs = interhuman.load_interhuman(root, ground=False)
+    assert [p.name for p in pairs] == ["1", "2"]
+    first = pairs[0]
+    assert first.positions.shape == (2, 7, 22, 3) and first.rotations.shape == (2, 7, 22, 3, 3)
+    assert first.fps == 30.0 and first.positions.dtype == np.float32
+    for k, person in enumerate(("person1", "person2")):
+        y_up, local = truth["1", person]
+        np.testing.assert_allclose(first.positions[k], y_up, atol=1e-5)
+        np.testing.assert_allclose(first.rotations[k, :, 1:], local, atol=1e-5)
+        np.testing.assert_array_equal(first.rotations[k, :, 0], np.broadcast_to(np.eye(3), (7, 3, 3)))
+    # Axis map: InterHuman's z (up) becomes y; y becomes -z.
+    raw = np.load(root / "motions_processed" / "person1" / "1.npy")
+    np.testing.assert_allclose(first.positions[0, :, 3, 1], raw[:, 9 + 2], atol=1e-6)
+    np.testing.assert_allclose(first.positions[0, :, 3, 2], -raw[:, 9 + 1], atol=1e-6)
+    grounded = interhuman.load_interhuman(root, names=["1"])[0]
+    shift = first.positions[..., 1] - grounded.positions[..., 1]
+    np.testing.assert_allclose(shift, cmu.floor_height(first.positions), atol=1e-5)
+
+
+def test_interhuman_errors(interhuman_root):
+    root, _ = interhuman_root
+    folder = root / "motions_processed"
+    np.save(folder / "person1" / "3.npy", np.zeros((4, 262), np.float32))
+    np.save(folder / "person2" / "3.npy", np.zeros((4, 262), np.float32))
+    with pytest.raises(ValueError, match=r"3\.npy: expected \[frames, 186 \+ 6k\].*got shape \(4, 262\)"):
+        interhuman.load_interhuman(root, names=["3"])
+    rng = np.random.default_rng(3)
+    np.save(folder / "person1" / "4.npy", rng.normal(size=(4, 492)).astype(np.float32))
+    with pytest.raises(ValueError, match=r"person2/4\.npy: missing partner file"):
+        interhuman.load_interhuman(root, names=["4"])
+    np.save(folder / "person2" / "4.npy", rng.normal(size=(5, 492)).astype(np.float32))
+    with pytest.raises(ValueError, match="frame counts differ"):
+        interhuman.load_interhuman(root, names=["4"])
+    np.save(folder / "person2" / "4.npy", np.zeros((4, 492), np.float32))
+    with pytest.raises(ValueError, match=r"4\.npy: degenerate 6D rotation of joint 1 in frame 0"):
+        interhuman.load_interhuman(root, names=["4"])
+    bad = np.load(folder / "person1" / "1.npy")
+    bad[2, 10] = np.inf
+    np.save(folder / "person1" / "1.npy", bad)
+    with pytest.raises(ValueError, match=r"1\.npy: non-finite value in frame 2"):
+        interhuman.load_interhuman(root, names=["1"])

@@ -486,12 +486,36 @@ def _format_vector(v: np.ndarray) -> str:
     return " ".join(f"{float(x):.6f}" for x in v)
 
 
-def hierarchy_text(skeleton: BvhSkeleton) -> str:
-    """The HIERARCHY block of ``skeleton`` as BVH text (tab-indented)."""
+def _children(skeleton: BvhSkeleton) -> list[list[int]]:
     children: list[list[int]] = [[] for _ in skeleton.names]
     for j, p in enumerate(skeleton.parents):
         if p >= 0:
             children[int(p)].append(j)
+    return children
+
+
+def _root(skeleton: BvhSkeleton) -> int:
+    roots = [j for j, p in enumerate(skeleton.parents) if p < 0]
+    if len(roots) != 1:
+        raise ValueError(f"write_bvh: skeleton needs exactly one root, has {len(roots)}")
+    return roots[0]
+
+
+def file_order(skeleton: BvhSkeleton) -> list[int]:
+    """Joint indices in the depth-first order a BVH file lists them (and its motion columns)."""
+    children = _children(skeleton)
+    order: list[int] = []
+    stack = [_root(skeleton)]
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(children[j]))
+    return order
+
+
+def hierarchy_text(skeleton: BvhSkeleton) -> str:
+    """The HIERARCHY block of ``skeleton`` as BVH text (tab-indented, joints in ``file_order``)."""
+    children = _children(skeleton)
     sites: list[list[np.ndarray]] = [[] for _ in skeleton.names]
     for p, offset in skeleton.end_sites:
         sites[p].append(offset)
@@ -514,18 +538,22 @@ def hierarchy_text(skeleton: BvhSkeleton) -> str:
             out.append(f"{pad}\t}}")
         out.append(f"{pad}}}")
 
-    roots = [j for j, p in enumerate(skeleton.parents) if p < 0]
-    if len(roots) != 1:
-        raise ValueError(f"write_bvh: skeleton needs exactly one root, has {len(roots)}")
-    emit(roots[0], 0)
+    emit(_root(skeleton), 0)
     return "\n".join(out) + "\n"
 
 
 def write_bvh(
     path: str | os.PathLike, skeleton: BvhSkeleton, motion: np.ndarray, frame_time: float
 ) -> None:
-    """Write ``skeleton`` and ``motion [F, C]`` (channel values, degrees) as a BVH file."""
+    """Write ``skeleton`` and ``motion [F, C]`` (channel values, degrees) as a BVH file.
+
+    A skeleton whose joints are not in depth-first order (e.g. the SMPL order) is written in
+    ``file_order``, its motion columns permuted to match; reading it back gives that order.
+    """
     motion = _check_motion(skeleton, motion)
+    starts = skeleton.channel_start()
+    columns = [int(starts[j]) + n for j in file_order(skeleton) for n in range(len(skeleton.channels[j]))]
+    motion = motion[:, columns]
     if not np.isfinite(motion).all():
         raise ValueError("write_bvh: motion has non-finite values")
     if not (math.isfinite(frame_time) and frame_time > 0):

@@ -39,6 +39,7 @@ def schedule():
     return cosine_schedule()
 
 
+@jax.jit
 def _perturb(params, key, scale=0.1):
     """Random non-zero parameters (the zero-initialised ones included), as after training."""
     leaves, tree = jax.tree_util.tree_flatten(params)
@@ -157,6 +158,8 @@ def test_denoiser_is_person_symmetric(trained_like, variant):
     swapped = apply(params, x[:, ::-1], t, c)
     assert float(jnp.abs(out).mean()) > 1e-2  # not trivially zero
     np.testing.assert_allclose(swapped, out[:, ::-1], atol=1e-5)
+    if variant is not jax.jit:
+        return  # the rest is about the model, not the transformation: check it once, under jit
     # ...and the persons do interact: changing person 1 changes person 0's prediction.
     poked = apply(params, x.at[:, 1].add(1.0), t, c)
     assert not np.allclose(poked[:, 0], out[:, 0], atol=1e-4)
@@ -165,10 +168,8 @@ def test_denoiser_is_person_symmetric(trained_like, variant):
     assert not np.allclose(apply(params, x, t[::-1], c), out, atol=1e-4)
     learned = dataclasses.replace(TINY, positional="learned")
     p_l = _perturb(init_params(learned, jax.random.PRNGKey(3), FRAMES), jax.random.PRNGKey(4))
-    m_l = InteractionDenoiser(learned)
-    np.testing.assert_allclose(
-        m_l.apply(p_l, x[:, ::-1], t, c), m_l.apply(p_l, x, t, c)[:, ::-1], atol=1e-5
-    )
+    apply_l = jax.jit(lambda x: InteractionDenoiser(learned).apply(p_l, x, t, c))
+    np.testing.assert_allclose(apply_l(x[:, ::-1]), apply_l(x)[:, ::-1], atol=1e-5)
 
 
 def test_denoiser_dropout_uses_its_rng(trained_like):
@@ -216,22 +217,27 @@ def _window(seed=0, observed_frames=4):
 FAST = SamplerConfig(num_steps=6)
 
 
-def test_sampler_inpaints_observed_frames_exactly(trained_like):
+@pytest.fixture(scope="module")
+def fast_sampler(trained_like):
+    """One jitted sampler shared by the tests (compiled once per mask shape)."""
+    model, params = trained_like
+    return make_sampler(model, params, FAST)
+
+
+def test_sampler_inpaints_observed_frames_exactly(trained_like, fast_sampler):
     model, params = trained_like
     observed, mask = _window()
     # Garbage (NaN) where unobserved must not leak; person 1 is a virtual partner (nothing observed).
     mask = mask.at[1].set(0.0)
     garbage = jnp.where(mask > 0, observed, jnp.nan)
-    x0 = jax.jit(lambda k, o, m: sample(make_denoise_fn(model, params), k, o, m, FAST, 0))(
-        jax.random.PRNGKey(0), garbage, mask
-    )
+    x0 = fast_sampler(jax.random.PRNGKey(0), garbage, mask, 0)
     chex.assert_shape(x0, (2, FRAMES, D))
     chex.assert_tree_all_finite(x0)
     np.testing.assert_array_equal(x0[0, :4], observed[0, :4])
     assert not np.allclose(x0[0, 4:], observed[0, 4:], atol=0.1)
     # A full-shape mask works the same as the broadcast one.
     full = jnp.broadcast_to(mask, observed.shape)
-    x0_full = sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), garbage, full, FAST, 0)
+    x0_full = fast_sampler(jax.random.PRNGKey(0), garbage, full, 0)
     np.testing.assert_allclose(x0_full, x0, atol=1e-5)
     with pytest.raises(ValueError, match="mask"):
         sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed, jnp.ones((3, FRAMES, 1)), FAST, 0)
@@ -239,9 +245,9 @@ def test_sampler_inpaints_observed_frames_exactly(trained_like):
         sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed[0], mask[0], FAST, 0)
 
 
-def test_sampler_deterministic_per_key_and_vmap_equals_loop(trained_like):
+def test_sampler_deterministic_per_key_and_vmap_equals_loop(trained_like, fast_sampler):
     model, params = trained_like
-    sampler = make_sampler(model, params, FAST)
+    sampler = fast_sampler
     observed, mask = _window()
     a = sampler(jax.random.PRNGKey(0), observed, mask, 1)
     np.testing.assert_array_equal(a, sampler(jax.random.PRNGKey(0), observed, mask, 1))
@@ -257,12 +263,12 @@ def test_sampler_deterministic_per_key_and_vmap_equals_loop(trained_like):
     np.testing.assert_allclose(batched, looped, atol=1e-4)
 
 
-def test_sampler_stochastic_eta(trained_like):
+def test_sampler_stochastic_eta(trained_like, fast_sampler):
     model, params = trained_like
     observed, mask = _window()
     noisy = dataclasses.replace(FAST, eta=1.0)
     a = make_sampler(model, params, noisy)(jax.random.PRNGKey(0), observed, mask, 0)
-    b = make_sampler(model, params, FAST)(jax.random.PRNGKey(0), observed, mask, 0)
+    b = fast_sampler(jax.random.PRNGKey(0), observed, mask, 0)
     chex.assert_tree_all_finite(a)
     np.testing.assert_array_equal(a[:, :4], observed[:, :4])
     assert not np.allclose(a, b, atol=1e-3)

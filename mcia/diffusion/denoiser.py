@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import chex
 import flax.linen as nn
@@ -190,11 +191,17 @@ class InteractionDenoiser(nn.Module):
 
 
 def init_params(config: DenoiserConfig, key: jax.Array, frames: int = 16):
-    """Initialise the denoiser's parameters (shapes do not depend on ``frames``)."""
-    model = InteractionDenoiser(config)
+    """Initialise the denoiser's parameters (shapes do not depend on ``frames``).
+
+    Jit-compiled: eager flax initialisation dispatches op by op and is several times slower."""
+    return _init_params_jit(config, key, frames)
+
+
+@partial(jax.jit, static_argnums=(0, 2))
+def _init_params_jit(config: DenoiserConfig, key: jax.Array, frames: int):
     x = jnp.zeros((1, 2, frames, config.feature_dim), jnp.float32)
     t = jnp.zeros((1,), jnp.int32)
-    return model.init(key, x, t, t, deterministic=True)
+    return InteractionDenoiser(config).init(key, x, t, t, deterministic=True)
 
 
 def count_params(params) -> int:

@@ -98,17 +98,23 @@ def trial_of(motion: cmu.TwoPersonMotion) -> str:
     return parts[1] if len(parts) > 1 else first
 
 
+def held_out_trials(trials: Sequence[str], requested: Sequence[str]) -> set[str]:
+    """The held-out trials: the requested ones that are present; when none of them is (a user's
+    own directory), the last two trials in sorted order if at least three pairs remain for
+    training, otherwise none (everything trains, and validation is skipped)."""
+    present = set(requested) & set(trials)
+    if present:
+        return present
+    ordered = sorted(set(trials))
+    return set(ordered[-2:]) if len(ordered) >= 5 else set()
+
+
 def build_dataset(
     motions: Sequence[cmu.TwoPersonMotion], config: DatasetConfig, source_digests: dict
 ) -> MotionDataset:
     """Cut trials into windows, split by trial, compute the training statistics."""
-    test_set = set(config.test_trials)
     trials = [trial_of(m) for m in motions]
-    unknown = test_set - set(trials)
-    if unknown:
-        raise ValueError(
-            f"held-out trial(s) {sorted(unknown)} not among the loaded pairs {sorted(trials)}"
-        )
+    test_set = held_out_trials(trials, config.test_trials)
     train, test = [], []
     for motion, trial in zip(motions, trials):
         (test if trial in test_set else train).append(motion_windows(motion, config.window, config.stride))

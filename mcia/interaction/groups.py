@@ -114,3 +114,20 @@ def transitions(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
     import jax.numpy as jnp
 
     return jnp.sum(jnp.asarray(PARTNER)[previous] != jnp.asarray(PARTNER)[current], axis=-1)
+
+
+def _slot_tables() -> tuple[np.ndarray, np.ndarray]:
+    slot = np.zeros((NUM_ACTIONS, NUM_CHARACTERS), np.int32)
+    side = np.zeros((NUM_ACTIONS, NUM_CHARACTERS), np.int32)
+    for a in range(NUM_ACTIONS):
+        for s in range(MAX_GROUPS):
+            if SLOT_VALID[a, s]:
+                for k in range(2):
+                    c = REGROUPINGS[a, s, k]
+                    if c >= 0:
+                        slot[a, c], side[a, c] = s, k
+    return slot, side
+
+
+# Where each character's motion comes from under an action: group slot and side (0 = A, 1 = B).
+SLOT_OF, SIDE_OF = _slot_tables()

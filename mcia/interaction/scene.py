@@ -1,0 +1,193 @@
+"""Scenes of any size (SPEC §4 "Large scenes", "Adding characters").
+
+A scene holds a fixed capacity of character slots (a multiple of four), so that adding
+characters never changes a shape and never recompiles: a slot is *real* when it holds a
+character of the scene; empty slots and the fillers of the last unit are *imaginary* (generated
+unobserved, never shown, measured or used as a guidance target). Characters are grouped into
+four-character planning units by the greedy distance-based strategy; units are independent
+given the scene, so a scene clip is a ``vmap`` over units, and each unit keeps a distance
+from the other units' characters through their previous clip.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcia import representation as rep
+from mcia.interaction import groups as G
+from mcia.interaction.space import SpaceConfig, Targets, hips_xz, unit_clip
+
+
+class Scene(NamedTuple):
+    """A running scene (a pytree).
+
+    window: ``[C, W, 262]`` each slot's last window, world features (its last H frames are what
+    the next clip observes); real: ``[C]`` 1 for characters of the scene; observed: ``[C]`` 1
+    once a character has a history (0 before its first clip); units: ``[U, 4]`` slot indices of
+    each planning unit (C = 4U); partner: ``[C]`` each slot's current partner slot, -1 single.
+    """
+
+    window: jax.Array
+    real: jax.Array
+    observed: jax.Array
+    units: jax.Array
+    partner: jax.Array
+
+
+def capacity_for(characters: int) -> int:
+    """Slots for ``characters``: the next multiple of four."""
+    return 4 * max(1, math.ceil(characters / 4))
+
+
+def form_units(hips: np.ndarray, real: np.ndarray) -> np.ndarray:
+    """The greedy distance-based units: repeatedly take the first unplaced real character and
+    its three nearest unplaced real characters; imaginary slots fill the last units.
+
+    hips ``[C, 2]`` current horizontal positions; real ``[C]``. -> units ``[C / 4, 4]``.
+    """
+    hips = np.asarray(hips, np.float64)
+    real = np.asarray(real) > 0
+    c = len(real)
+    if c % 4:
+        raise ValueError(f"form_units: slot count {c} is not a multiple of 4")
+    unplaced = [i for i in range(c) if real[i]]
+    fillers = [i for i in range(c) if not real[i]]
+    units = []
+    while unplaced:
+        first = unplaced.pop(0)
+        d = [np.linalg.norm(hips[j] - hips[first]) for j in unplaced]
+        near = [unplaced[k] for k in np.argsort(d, kind="stable")[:3]]
+        for j in near:
+            unplaced.remove(j)
+        unit = [first] + near
+        while len(unit) < 4:
+            unit.append(fillers.pop(0))
+        units.append(unit)
+    while fillers:
+        units.append([fillers.pop(0) for _ in range(4)])
+    return np.array(units, np.int32)
+
+
+def unit_actions(partner: jax.Array, units: jax.Array) -> jax.Array:
+    """Each unit's current re-grouping from the scene's partner table. partner ``[C]``,
+    units ``[U, 4]`` -> ``[U]`` action indices; a partner outside the unit counts as none."""
+    local = jnp.full(units.shape, -1, jnp.int32)
+    p = partner[units]  # [U, 4] slot indices
+    for k in range(4):
+        local = jnp.where(p == units[:, k : k + 1], k, local)
+    table = jnp.asarray(G.PARTNER)  # [10, 4]
+    match = (local[:, None, :] == table[None]).all(axis=-1)  # [U, 10]
+    return jnp.argmax(match, axis=-1).astype(jnp.int32)
+
+
+def apply_actions(partner: jax.Array, units: jax.Array, actions: jax.Array) -> jax.Array:
+    """The scene's partner table after each unit took its re-grouping. -> ``[C]``."""
+    local = jnp.asarray(G.PARTNER)[actions]  # [U, 4] local partner index or -1
+    glob = jnp.where(local >= 0, jnp.take_along_axis(units, jnp.maximum(local, 0), axis=1), -1)
+    return partner.at[units.reshape(-1)].set(glob.reshape(-1))
+
+
+def external_targets(window: jax.Array, real: jax.Array, units: jax.Array, config: SpaceConfig) -> Targets:
+    """Per unit, the other units' characters as guidance targets over the next window.
+
+    Their positions over the next window are not known yet: the observed frames use their last
+    H frames (the same moments), the generated frames hold their last position. -> hips
+    ``[U, C, W, 2]``, valid ``[U, C]``.
+    """
+    h = config.observed
+    hips = hips_xz(window[:, -h:])  # [C, H, 2]
+    hold = jnp.repeat(hips[:, -1:], config.new, axis=1)
+    track = jnp.concatenate([hips, hold], axis=1)  # [C, W, 2]
+    in_unit = (jnp.arange(window.shape[0])[None, :, None] == units[:, None, :]).any(axis=-1)  # [U, C]
+    valid = real[None, :] * (1.0 - in_unit)
+    return Targets(jnp.broadcast_to(track, (units.shape[0],) + track.shape), valid)
+
+
+def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, config: SpaceConfig,
+               frames: rep.CanonicalFrame | None = None) -> tuple[Scene, jax.Array]:
+    """The next clip of every unit (``vmap`` over units) under ``actions [U]``.
+
+    frames: optional per-unit, per-slot canonical frames ``[U, 4]`` (placing a first clip).
+    -> (scene with the new windows and partners, new frames ``[C, w, 262]`` world features).
+    """
+    u = scene.units.shape[0]
+    chex.assert_shape(actions, (u,))
+    external = external_targets(scene.window, scene.real, scene.units, config)
+    history = scene.window[:, -config.observed:][scene.units]  # [U, 4, H, 262]
+    keys = jax.random.split(key, u)
+
+    def one(k, hist, real, obs, action, ext_hips, ext_valid, frame):
+        return unit_clip(apply, net, k, hist, real, action, Targets(ext_hips, ext_valid), config,
+                         frames=frame, observe=obs).windows
+
+    if frames is None:
+        windows = jax.vmap(lambda *a: one(*a, None))(
+            keys, history, scene.real[scene.units], scene.observed[scene.units], actions,
+            external.hips, external.valid)
+    else:
+        windows = jax.vmap(one)(keys, history, scene.real[scene.units], scene.observed[scene.units], actions,
+                                external.hips, external.valid, frames)
+    new_window = scene.window.at[scene.units.reshape(-1)].set(windows.reshape((-1,) + windows.shape[2:]))
+    # Characters not real stay unobserved; real ones now have a history.
+    scene = Scene(new_window, scene.real, scene.real, scene.units, apply_actions(scene.partner, scene.units, actions))
+    return scene, new_window[:, config.observed:]
+
+
+def placement_frames(characters: int, capacity: int, spacing: float = 2.5, facing: str = "random",
+                     key: jax.Array | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Where pairs start: pair p of the scene on a square grid with ``spacing`` metres.
+
+    facing: "random" (uniform yaw per pair), "centre" (every pair's A faces the grid centre)
+    or "same" (all face +Z). -> (yaw ``[C // 2]``, origin ``[C // 2, 3]``) per pair slot.
+    """
+    pairs = capacity // 2
+    side = math.ceil(math.sqrt(pairs))
+    grid = np.array([(i % side, i // side) for i in range(pairs)], np.float32) * spacing
+    grid -= grid[: max(1, math.ceil(characters / 2))].mean(axis=0)
+    origin = np.stack([grid[:, 0], np.zeros(pairs, np.float32), grid[:, 1]], axis=-1)
+    if facing == "random":
+        key = jax.random.PRNGKey(0) if key is None else key
+        yaw = np.asarray(jax.random.uniform(key, (pairs,), minval=-np.pi, maxval=np.pi))
+    elif facing == "centre":
+        yaw = np.arctan2(-origin[:, 0], -origin[:, 2])
+    elif facing == "same":
+        yaw = np.zeros(pairs, np.float32)
+    else:
+        raise ValueError(f"facing must be random, centre or same, got {facing!r}")
+    return yaw.astype(np.float32), origin.astype(np.float32)
+
+
+def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = None,
+                spacing: float = 2.5) -> tuple[Scene, np.ndarray]:
+    """A scene of ``characters`` real slots (of ``capacity``), nobody observed yet, paired
+    (0,1), (2,3), ...; units are consecutive pairs of pairs. -> (scene, pair-grid hips [C, 2])."""
+    if characters < 2:
+        raise ValueError(f"a scene needs at least 2 characters, got {characters}")
+    capacity = capacity_for(characters) if capacity is None else capacity
+    if capacity % 4 or capacity < characters:
+        raise ValueError(f"capacity {capacity} must be a multiple of 4 and at least {characters}")
+    real = (np.arange(capacity) < characters).astype(np.float32)
+    partner = np.arange(capacity) ^ 1  # (0,1), (2,3), ...
+    partner = np.where(real[partner] > 0, partner, -1)
+    partner = np.where(real > 0, partner, -1).astype(np.int32)
+    units = np.arange(capacity, dtype=np.int32).reshape(-1, 4)
+    window = jnp.zeros((capacity, config.window, rep.FEATURE_DIM), jnp.float32)
+    return Scene(window, jnp.asarray(real), jnp.zeros(capacity, jnp.float32), jnp.asarray(units),
+                 jnp.asarray(partner)), real
+
+
+def first_clip_frames(yaw: np.ndarray, origin: np.ndarray) -> rep.CanonicalFrame:
+    """Per-unit, per-slot frames ``[U, 4]`` for the first clip under the matching (0,1),(2,3):
+    slot 0 is pair 2u, slot 1 pair 2u + 1; unused slots get pair 2u's frame."""
+    pairs = len(yaw)
+    u = pairs // 2
+    y = np.stack([yaw[0::2], yaw[1::2], yaw[0::2], yaw[0::2]], axis=1)
+    o = np.stack([origin[0::2], origin[1::2], origin[0::2], origin[0::2]], axis=1)
+    assert y.shape == (u, 4)
+    return rep.CanonicalFrame(jnp.asarray(y), jnp.asarray(o))

@@ -135,7 +135,10 @@ def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, con
                                 external.hips, external.valid, frames)
     new_window = scene.window.at[scene.units.reshape(-1)].set(windows.reshape((-1,) + windows.shape[2:]))
     # Characters not real stay unobserved; real ones now have a history.
-    scene = Scene(new_window, scene.real, scene.real, scene.units, apply_actions(scene.partner, scene.units, actions))
+    partner = apply_actions(scene.partner, scene.units, actions)
+    # Only real characters have partners (a real one grouped with a filler dances alone).
+    partner = jnp.where((scene.real > 0) & (scene.real[jnp.maximum(partner, 0)] > 0) & (partner >= 0), partner, -1)
+    scene = Scene(new_window, scene.real, scene.real, scene.units, partner)
     return scene, new_window[:, config.observed:]
 
 
@@ -191,3 +194,101 @@ def first_clip_frames(yaw: np.ndarray, origin: np.ndarray) -> rep.CanonicalFrame
     o = np.stack([origin[0::2], origin[1::2], origin[0::2], origin[0::2]], axis=1)
     assert y.shape == (u, 4)
     return rep.CanonicalFrame(jnp.asarray(y), jnp.asarray(o))
+
+
+def place_window(template: jax.Array, yaw, origin) -> jax.Array:
+    """A canonical window ``[2, W, 262]`` moved so that its A starts at ``origin`` facing
+    ``yaw``. -> world features ``[2, W, 262]``."""
+    return rep.features_to_world(template, rep.CanonicalFrame(jnp.asarray(yaw, jnp.float32),
+                                                              jnp.asarray(origin, jnp.float32)))
+
+
+def add_characters(scene: Scene, count: int, templates: jax.Array, yaw: np.ndarray, origin: np.ndarray) -> Scene:
+    """Newcomers join a running scene in pairs (host-side: between clips).
+
+    They take the first free slots; pair k of the newcomers stands where ``templates[k]``
+    (canonical windows ``[count // 2, 2, W, 262]``, e.g. from the environment's bank) puts it
+    after placing it at ``(yaw[k], origin[k])``. That window only gives their group its frame:
+    newcomers are unobserved in their first clip. Earlier characters keep their windows, and
+    the planning units are re-formed by the greedy strategy. -> the new scene.
+    """
+    if count < 1 or count % 2:
+        raise ValueError(f"characters join in pairs: count must be a positive even number, got {count}")
+    real = np.asarray(scene.real) > 0
+    free = np.nonzero(~real)[0]
+    if len(free) < count:
+        raise ValueError(f"scene has {len(free)} free slots, cannot add {count} characters "
+                         f"(make the scene with a larger capacity)")
+    slots = free[:count]
+    window = scene.window
+    partner = np.asarray(scene.partner).copy()
+    for k in range(count // 2):
+        a, b = int(slots[2 * k]), int(slots[2 * k + 1])
+        placed = place_window(templates[k], yaw[k], origin[k])
+        window = window.at[a].set(placed[0]).at[b].set(placed[1])
+        partner[a], partner[b] = b, a
+    new_real = real.copy()
+    new_real[slots] = True
+    observed = np.asarray(scene.observed).copy()
+    observed[slots] = 0.0
+    hips = np.asarray(hips_xz(window[:, -1:]))[:, 0]
+    units = form_units(hips, new_real)
+    return Scene(window, jnp.asarray(new_real.astype(np.float32)), jnp.asarray(observed), jnp.asarray(units),
+                 jnp.asarray(partner))
+
+
+def random_policy(key: jax.Array, scene: Scene, matchings_only: bool = False) -> jax.Array:
+    """Uniformly random re-groupings, one per unit. -> ``[U]``."""
+    n = G.NUM_MATCHINGS if matchings_only else G.NUM_ACTIONS
+    return jax.random.randint(key, (scene.units.shape[0],), 0, n)
+
+
+def keep_policy(key: jax.Array, scene: Scene) -> jax.Array:
+    """Everyone keeps their partner (the independent-pairs baseline's grouping)."""
+    return unit_actions(scene.partner, scene.units)
+
+
+class SceneClips(NamedTuple):
+    """What a rollout records per clip."""
+
+    positions: jax.Array  # [T, C, w, 22, 3] world joint positions of the new frames
+    partner: jax.Array  # [T, C] partner table during the clip
+    actions: jax.Array  # [T, U]
+
+
+def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig) -> tuple[Scene, SceneClips]:
+    """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
+
+    policy: pure ``(key, scene) -> actions [U]``. A unit holding a character in its first clip
+    keeps its grouping (newcomers dance their first clip with the partner they came with).
+    """
+
+    def body(scene, k):
+        k_pol, k_gen = jax.random.split(k)
+        current = unit_actions(scene.partner, scene.units)
+        chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
+        first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
+        actions = jnp.where(first, current, chosen)
+        scene, new = scene_clip(apply, net, k_gen, scene, actions, config)
+        return scene, SceneClips(rep.features_to_positions(new), scene.partner, actions)
+
+    return jax.lax.scan(body, scene, jax.random.split(key, clips))
+
+
+def start_scene(apply, net, key: jax.Array, characters: int, config: SpaceConfig, capacity: int | None = None,
+                spacing: float = 2.5, facing: str = "random") -> tuple[Scene, SceneClips]:
+    """A new scene: pairs placed on a grid, each pair's first clip generated with nothing
+    observed (and the cross-group guidance on). -> (scene, the first clip)."""
+    scene, _ = empty_scene(characters, config, capacity, spacing)
+    k_place, k_gen = jax.random.split(key)
+    yaw, origin = placement_frames(characters, scene.real.shape[0], spacing, facing, k_place)
+    frames = first_clip_frames(yaw, origin)
+    actions = jnp.zeros((scene.units.shape[0],), jnp.int32)
+    scene, new = _first_clip(apply, config)(net, k_gen, scene, actions, frames)
+    first = SceneClips(rep.features_to_positions(new)[None], scene.partner[None], actions[None])
+    return scene, first
+
+
+def _first_clip(apply, config: SpaceConfig):
+    return jax.jit(lambda net, key, scene, actions, frames: scene_clip(apply, net, key, scene, actions, config,
+                                                                        frames=frames))

@@ -1,0 +1,1 @@
+"""Benchmarks: speed measurements run as `python -m benchmarks.<name>`."""

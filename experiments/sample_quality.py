@@ -1,0 +1,265 @@
+"""Sample quality of the two-character model against held-out data (issue 3, item 6).
+
+    python -m experiments.sample_quality [--model runs/x/model.msgpack] [--out out/sample_quality]
+                                         [--samples 64] [--steps 20] [--cfg-scale 1] [--seed 0]
+
+Draws ``samples`` two-person windows unconditionally (nothing observed) and ``samples``
+inpainted ones (the first ``observed_frames`` frames of held-out test windows given, the rest
+generated), each kind in ONE jitted, vmapped call of the DDIM sampler, in the canonical frame.
+Compares them with the held-out windows of the model's own split (its training meta names the
+held-out pairs; window length and stride too): foot skating (m/frame, feet in contact by
+height), bone-length error (against the nearer of the two dancers' median held-out skeletons;
+the lead and the follow have different sizes and the model may draw either as person A),
+penetration share (partner hip distance < 0.2 m), partner hip distance (median, histogram),
+mean jerk (FlowMDM's). Inpainted windows are scored on their generated frames (with the frames
+before them that jerk and skating need at the seam); unconditional windows and data windows on
+every frame.
+
+Writes to ``out``: ``quality.json``, ``hip_distance.png``, ``samples_unconditional.gif``,
+``samples_inpainted.gif`` (a few samples side by side, 3 m apart), ``keyframes_*.png``.
+Prints, last, one JSON line (unprefixed keys: unconditional samples; ``inpainted_``, ``data_``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcia import representation as rep
+from mcia import viz
+from mcia.cli import parse_config, run_main
+from mcia.data import cmu
+from mcia.data.dataset import DatasetConfig, prepare
+from mcia.diffusion import pretrained
+from mcia.diffusion.sampler import SamplerConfig
+from mcia.evaluation import motion_metrics as mm
+
+SPACING_M = 3.0  # samples side by side in the animation
+
+
+@dataclass(frozen=True)
+class SampleQualityConfig:
+    """Mirrored one to one on the command line."""
+
+    model: Optional[str] = None  # a model.msgpack; None = the built-in model
+    out: str = "out/sample_quality"
+    samples: int = 64  # windows of each kind
+    steps: int = SamplerConfig.num_steps  # DDIM steps
+    cfg_scale: float = 1.0  # classifier-free guidance (1 = conditional only)
+    seed: int = 0
+    bvh_dir: str = str(cmu.DEFAULT_DUET_DIR)
+    data_dir: str = "data"  # dataset cache
+    observed_frames: int = 10  # H: frames given to the inpainted samples
+    motion_type: Optional[str] = None  # None = the model's first motion type
+    animated: int = 4  # samples in each animation
+
+    def __post_init__(self):
+        for name in ("samples", "steps", "observed_frames"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.animated < 0:
+            raise ValueError(f"--animated must be >= 0, got {self.animated}")
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+@partial(jax.jit, static_argnames="start")
+def window_metrics(positions: jax.Array, references: jax.Array, start: int = 0) -> dict:
+    """Scores of windows ``[N, 2, F, 22, 3]`` on frames ``start:`` (jerk and skating also see the
+    3 and 1 frames before ``start``). references ``[K, 21]``: candidate skeletons.
+
+    Returns pooled scalars (``foot_skating`` pooled over all contacts) and per-frame hip
+    distances ``[N, F - start]``.
+    """
+    frames = positions.shape[2]
+    hip = mm.partner_hip_distance(positions[:, :, start:])  # [N, F']
+    slide, contact = mm.foot_slides(positions[:, :, max(start - 1, 0):])
+    errors = jnp.stack([mm.bone_length_error(positions[:, :, start:], r) for r in references])  # [K, N, 2]
+    jerk = mm.mean_jerk(positions[:, :, max(min(start - 3, frames - 4), 0):])  # [N, 2]
+    return {
+        "foot_skating": jnp.sum(slide * contact) / jnp.maximum(jnp.sum(contact), 1.0),
+        "foot_contact_share": jnp.mean(contact),
+        "bone_length_error_m": jnp.mean(jnp.min(errors, axis=0)),
+        "penetration_share": jnp.mean(hip < mm.PENETRATION_THRESHOLD_M),
+        "median_partner_hip_distance_m": jnp.median(hip),
+        "mean_jerk": jnp.mean(jerk),
+        "hip_distance": hip,
+    }
+
+
+def median_skeletons(positions: np.ndarray) -> np.ndarray:
+    """The two dancers' median bone lengths over held-out windows: ``[N, 2, F, 22, 3] -> [2, 21]``."""
+    lengths = np.asarray(mm.bone_lengths(jnp.asarray(positions)))  # [N, 2, F, 21]
+    return np.median(lengths.transpose(1, 0, 2, 3).reshape(2, -1, lengths.shape[-1]), axis=1)
+
+
+def goals(kind: dict, data: dict) -> dict:
+    """Issue 3's sample goals for one kind of samples."""
+    return {
+        "median_hip_distance_within_25pct": bool(
+            abs(kind["median_partner_hip_distance_m"] - data["median_partner_hip_distance_m"])
+            <= 0.25 * data["median_partner_hip_distance_m"]
+        ),
+        "penetration_at_most_2x_data": bool(kind["penetration_share"] <= 2.0 * data["penetration_share"]),
+        "foot_skating_at_most_2x_data": bool(kind["foot_skating"] <= 2.0 * data["foot_skating"]),
+    }
+
+
+# ----------------------------------------------------------------------------- pictures
+
+
+def side_by_side(positions: np.ndarray, count: int) -> np.ndarray:
+    """First ``count`` windows ``[N, 2, F, 22, 3]`` -> characters ``[2 count, F, 22, 3]``, the
+    windows ``SPACING_M`` apart along x (person A of window k is character 2k, B is 2k + 1)."""
+    chosen = positions[:count]
+    offsets = (np.arange(len(chosen)) - (len(chosen) - 1) / 2) * SPACING_M
+    shifted = chosen + np.stack([offsets, np.zeros_like(offsets), np.zeros_like(offsets)], -1)[:, None, None, None]
+    return shifted.reshape((-1,) + chosen.shape[2:])
+
+
+def write_pictures(out: Path, kinds: dict, data_hip: np.ndarray, animated: int, observed: int) -> list[str]:
+    files = [
+        viz.plot_densities(
+            {**{f"{name} samples": k["hip_distance"] for name, k in kinds.items()}, "held-out data": data_hip},
+            out / "hip_distance.png",
+            xlabel="partner hip distance (m)",
+        )
+    ]
+    for name, k in kinds.items():
+        if animated == 0:
+            continue
+        characters = side_by_side(k["positions"], animated)
+        frames = characters.shape[1]
+        title = f"{name} samples" + (f" (first {observed} frames given)" if name == "inpainted" else "")
+        files.append(viz.animate(characters, out / f"samples_{name}.gif", title=title))
+        keys = sorted({0, frames // 3, (2 * frames) // 3, frames - 1})
+        files.append(viz.keyframe_figure(characters, out / f"keyframes_{name}.png", keys, title=title))
+    return [str(f) for f in files]
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def held_out_windows(config: SampleQualityConfig, meta: dict) -> tuple[np.ndarray, dict]:
+    """The held-out test windows of the model's own split (its window, stride, held-out pairs)."""
+    train_config = meta.get("train_config", {})
+    test_pairs = tuple(meta.get("data", {}).get("test_pairs", ())) or DatasetConfig.test_trials
+    dataset, path, _ = prepare(
+        DatasetConfig(
+            bvh_dir=config.bvh_dir,
+            out=config.data_dir,
+            window=int(train_config.get("window", DatasetConfig.window)),
+            stride=int(train_config.get("stride", DatasetConfig.stride)),
+            test_trials=test_pairs,
+        )
+    )
+    if len(dataset.test) == 0:
+        raise ValueError(f"{config.bvh_dir}: no held-out windows (held-out pairs {list(test_pairs)} not found)")
+    return dataset.test, {"cache": str(path), "test_pairs": dataset.meta["test_pairs"], "test_windows": len(dataset.test)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(SampleQualityConfig, argv, description=__doc__)
+    start_time = time.time()
+    model_path = Path(config.model) if config.model else pretrained.DEFAULT_MODEL_PATH
+    model = pretrained.load_model(model_path)
+    meta = model.meta
+    motion_name = config.motion_type or model.motion_types[0]
+    motion_type = pretrained.motion_type_index(model, motion_name)
+    test, data_info = held_out_windows(config, meta)
+    frames = test.shape[2]
+    if config.observed_frames >= frames:
+        raise ValueError(f"--observed-frames {config.observed_frames} leaves nothing to generate in {frames}-frame windows")
+    if frames > model.config.max_frames:
+        raise ValueError(f"held-out windows of {frames} frames exceed the model's max_frames {model.config.max_frames}")
+    print(f"model {model_path} (step {meta.get('step')}, width {model.config.width}, "
+          f"{model.config.blocks} blocks); {len(test)} held-out windows of {frames} frames, "
+          f"pairs {data_info['test_pairs']}")
+
+    sampler = SamplerConfig(num_steps=config.steps, cfg_scale=config.cfg_scale)
+    n, h = config.samples, config.observed_frames
+    key_uncond, key_inpaint = jax.random.split(jax.random.PRNGKey(config.seed))
+    chosen = np.linspace(0, len(test) - 1, n).round().astype(int)  # spread over the held-out pairs
+    observed = rep.normalize(jnp.asarray(test[chosen]), model.stats)  # [n, 2, F, 262]
+    masks = {
+        "unconditional": jnp.zeros((n, 2, frames, 1)),
+        "inpainted": jnp.zeros((n, 2, frames, 1)).at[:, :, :h].set(1.0),
+    }
+    inputs = {"unconditional": (key_uncond, jnp.zeros_like(observed)), "inpainted": (key_inpaint, observed)}
+
+    def to_positions(x: jax.Array) -> np.ndarray:
+        return np.asarray(rep.features_to_positions(rep.denormalize(x, model.stats)))
+
+    data_positions = np.asarray(rep.features_to_positions(jnp.asarray(test)))  # [M, 2, F, 22, 3]
+    references = jnp.asarray(median_skeletons(data_positions))
+    data = {k: np.asarray(v) for k, v in window_metrics(jnp.asarray(data_positions), references, 0).items()}
+    kinds, timing = {}, {}
+    for name, mask in masks.items():
+        key, obs = inputs[name]
+        t0 = time.time()
+        x0 = pretrained.sample_batch(model, jax.random.split(key, n), obs, mask, motion_type, sampler)
+        x0 = jax.block_until_ready(x0)
+        timing[name] = round(time.time() - t0, 2)
+        positions = to_positions(x0)
+        mm.check_finite(positions, f"{name} samples")
+        scores = window_metrics(jnp.asarray(positions), references, h if name == "inpainted" else 0)
+        kinds[name] = {k: np.asarray(v) for k, v in scores.items()} | {"positions": positions}
+        print(f"{name}: {n} windows in {timing[name]:.1f} s (compile included)")
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = write_pictures(out, kinds, data["hip_distance"], min(config.animated, n), h)
+
+    scalar_keys = ("median_partner_hip_distance_m", "penetration_share", "foot_skating", "bone_length_error_m",
+                   "mean_jerk", "foot_contact_share")
+    scalars = lambda m: {k: round(float(m[k]), 6) for k in scalar_keys}  # noqa: E731
+    data_s = scalars(data)
+    result = {**scalars(kinds["unconditional"])}
+    result |= {f"inpainted_{k}": v for k, v in scalars(kinds["inpainted"]).items()}
+    result |= {f"data_{k}": v for k, v in data_s.items()}
+    per_kind_goals = {name: goals(scalars(k), data_s) for name, k in kinds.items()}
+    result["goals"] = {
+        **{f"{name}_{g}": v for name, gs in per_kind_goals.items() for g, v in gs.items()},
+        "all": all(v for gs in per_kind_goals.values() for v in gs.values()),
+    }
+    result |= {
+        "foot_skating_unit": "m/frame (30 fps)",
+        "samples": n,
+        "observed_frames": h,
+        "frames": frames,
+        "ddim_steps": config.steps,
+        "cfg_scale": config.cfg_scale,
+        "model_step": meta.get("step"),
+        "sampling_seconds": timing,
+        "seconds": round(time.time() - start_time, 1),
+    }
+    record = {
+        **result,
+        "config": dataclasses.asdict(config),
+        "model": str(model_path),
+        "data": data_info,
+        "reference_bone_lengths_m": np.round(np.asarray(references), 4).tolist(),
+        "hip_distance_quantiles_m": {
+            name: np.round(np.quantile(v, [0.05, 0.25, 0.5, 0.75, 0.95]), 3).tolist()
+            for name, v in [("unconditional", kinds["unconditional"]["hip_distance"]),
+                            ("inpainted", kinds["inpainted"]["hip_distance"]), ("data", data["hip_distance"])]
+        },
+        "files": files,
+    }
+    (out / "quality.json").write_text(json.dumps(record, indent=2))
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    run_main(main)

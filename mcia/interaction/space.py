@@ -89,6 +89,18 @@ def make_net(params, stats: rep.NormStats, motion_type: int = 0, null_type: int 
                cosine_schedule() if schedule is None else schedule)
 
 
+def net_from_model(model, motion_type: str | None = None):
+    """``(apply, net)`` for a :class:`mcia.diffusion.pretrained.TwoCharacterModel`; the motion
+    type defaults to the model's first."""
+    module = model.module
+    index = 0 if motion_type is None else model.motion_types.index(motion_type)
+
+    def apply(params, x, t, c):
+        return module.apply(params, x, t, c, deterministic=True)
+
+    return apply, make_net(model.params, model.stats, index, model.null_motion_type)
+
+
 # --------------------------------------------------------------------------- geometry
 
 

@@ -14,7 +14,12 @@ The sweep (``--sweep``, on by default) runs the default model at batch 8 once pe
 or thread setting, each in a fresh subprocess (XLA reads ``XLA_FLAGS`` once, at start-up, and
 aborts on a flag it does not know, so each candidate is tried alone; a rejected one is
 reported, not fatal), and prints windows/s for each. What was measured and adopted is in
-``docs/DECISIONS.md`` ("Sampler speed on the CPU").
+``docs/DECISIONS.md`` ("Sampler speed on the CPU"). In short (2 vCPUs of a Sapphire Rapids
+Xeon, jaxlib 0.10.2, shared with a training run): the sampler reaches 0.7-0.9 of the matmul
+rate at batch 8; no XLA option was faster than the spread between identical baseline runs
+(6.1-9.6 windows/s), YNNPACK dot fusion was consistently slower, so XLA's defaults are kept.
+The gap to the matmul rate is attention (small batched dots), LayerNorm/softmax/GELU and the
+AdaLN mat-vecs; the dense layers themselves run at the matmul rate.
 
 Prints, last, one JSON line: ``default_batch8_windows_per_s``, ``default_batch8_flops_ratio``
 (achieved / JAX matmul), ``default_batch8_flops_ratio_numpy``, the same with ``intergen_``,
@@ -44,15 +49,15 @@ SWEEP: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("fast_math", "--xla_cpu_enable_fast_math=true", ()),
     ("single_thread_eigen", "--xla_cpu_multi_thread_eigen=false", ()),
     ("vector_width_512", "--xla_cpu_prefer_vector_width=512", ()),
-    ("max_isa_avx2", "--xla_cpu_max_isa=AVX2", ()),
     ("xnnpack", "--xla_cpu_use_xnnpack=true", ()),
     ("xnn_graph_fusion", "--xla_cpu_experimental_xnn_graph_fusion_mode=XNN_GRAPH_FUSION_MODE_GREEDY", ()),
-    ("ynn_fusion_dot", "--xla_cpu_experimental_ynn_fusion_type=dot", ()),
     ("onednn", "--xla_cpu_use_onednn=true", ()),
     ("one_core", "", ("taskset", "-c", "0")),
-    # Also measured once and dropped from the default sweep (no gain, see docs/DECISIONS.md):
-    # --xla_cpu_use_thunk_runtime=false (ignored: "no longer supported" in jaxlib 0.10.2),
+    ("baseline_again", "", ()),  # the spread of the two baselines is the noise floor
+    # Also measured and dropped from the default sweep (never better than the baseline, see
+    # docs/DECISIONS.md): --xla_cpu_max_isa=AVX2, --xla_cpu_experimental_ynn_fusion_type=dot,
     # --xla_cpu_experimental_xnn_fusion_type=dot, --xla_cpu_experimental_onednn_fusion_type=dot,
+    # --xla_cpu_use_thunk_runtime=false (ignored: "no longer supported" in jaxlib 0.10.2), and
     # --xla_force_host_platform_device_count=2 with the batch sharded over the two devices (--shard).
 )
 
@@ -70,7 +75,7 @@ class BenchConfig:
     repeats: int = 2  # timed runs per point (best is reported)
     matmul_size: int = 2048
     sweep: bool = True
-    sweep_repeats: int = 1
+    sweep_repeats: int = 2
     sweep_timeout_s: int = 120
     shapes: bool = True  # print the matmul shapes of the default model at batch 8
     worker: bool = False  # internal: one sweep point, prints a JSON line

@@ -83,9 +83,11 @@ def inpaint(x0: jnp.ndarray, observed: jnp.ndarray, mask: jnp.ndarray) -> jnp.nd
 
 
 def guide(
-    x0: jnp.ndarray, guidance_fn: GuidanceFn, guidance_scale: float, mask: jnp.ndarray
+    x0: jnp.ndarray, guidance_fn: GuidanceFn, guidance_scale: float, mask: jnp.ndarray,
+    precondition: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
 ) -> jnp.ndarray:
-    """``x0 + s · (1 − m) ⊙ ∇_x0 J(x0)``.
+    """``x0 + s · (1 − m) ⊙ P(∇_x0 J(x0))``, P the identity unless ``precondition`` is given
+    (e.g. the interaction space turns a hip gradient into a rigid step of the whole body).
 
     The gradient is taken w.r.t. x0 alone (``stop_gradient``: no backpropagation through the
     network). It is masked to the unobserved entries: the observed frames are kept exactly
@@ -93,6 +95,8 @@ def guide(
     call a noised context that disagrees with the observation.
     """
     grad = jax.grad(lambda x: jnp.asarray(guidance_fn(x), jnp.float32).reshape(()))(jax.lax.stop_gradient(x0))
+    if precondition is not None:
+        grad = precondition(grad)
     return x0 + guidance_scale * (1.0 - mask) * grad
 
 
@@ -119,6 +123,7 @@ def sample(
     guidance_fn: GuidanceFn | None = None,
     schedule: Schedule | None = None,
     null_motion_type: int | None = None,
+    guidance_precondition: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
 ) -> jnp.ndarray:
     """Draw one two-person window by DDIM with inpainting and guidance (Algorithm 1).
 
@@ -145,7 +150,7 @@ def sample(
         x0 = predict_x0(denoise_fn, x_t, t, motion_type, config.cfg_scale, null_motion_type)
         x0 = inpaint(x0, observed, mask)
         if guidance_fn is not None:
-            x0 = guide(x0, guidance_fn, config.guidance_scale, mask)
+            x0 = guide(x0, guidance_fn, config.guidance_scale, mask, guidance_precondition)
         noise = jax.random.normal(k, x_t.shape, x_t.dtype) if config.eta > 0.0 else None
         return ddim_step(schedule, x_t, x0, t, t_prev, config.eta, noise), None
 

@@ -50,6 +50,7 @@ class SpaceConfig:
     guidance: bool = True  # False: no cross-group guidance at all (the independent baseline)
     order: str = "sequential"  # or "parallel"
     sampler: smp.SamplerConfig = smp.SamplerConfig()
+    rigid_guidance: bool = True  # the hip gradient moves the whole body (see rigid_precondition)
 
     def __post_init__(self):
         if self.order not in ("sequential", "parallel"):
@@ -165,6 +166,37 @@ def guidance_objective(x0: jax.Array, frame: rep.CanonicalFrame, real: jax.Array
     return objective
 
 
+def rigid_precondition(grad: jax.Array, stats: rep.NormStats) -> jax.Array:
+    """Turn the gradient on the pelvis's horizontal position into a rigid horizontal step of
+    the whole body. grad ``[2, W, 262]`` (normalised) -> step ``[2, W, 262]``.
+
+    The raw gradient of ``J_hip`` touches the pelvis entries only, and the network's next
+    prediction mostly pulls a pelvis that left its body back; moving every joint (and the
+    velocities, consistently) by the same metres keeps the body whole. The step in metres is
+    the pelvis gradient in metres, ``g / std_pelvis``; each joint's normalised entry moves by
+    that over its own std. The other entries keep their raw gradient.
+    """
+    std_pos = stats.std[rep.POSITIONS].reshape(22, 3)
+    std_vel = stats.std[rep.VELOCITIES].reshape(22, 3)
+    g_pos = grad[..., rep.POSITIONS].reshape(grad.shape[:-1] + (22, 3))
+    xz = jnp.array([1.0, 0.0, 1.0])
+    metres = (g_pos[..., PELVIS, :] / std_pos[PELVIS]) * xz  # [2, W, 3] horizontal step in metres
+    pos_step = metres[..., None, :] / std_pos  # every joint, [2, W, 22, 3]
+    vel_metres = jnp.concatenate([metres[:, 1:] - metres[:, :-1], jnp.zeros_like(metres[:, :1])], axis=1)
+    vel_step = vel_metres[..., None, :] / std_vel
+    raw_pos = g_pos.at[..., PELVIS, :].multiply(1.0 - xz)  # the pelvis's xz becomes the rigid step
+    lead = grad.shape[:-1]
+    return jnp.concatenate([
+        (pos_step + raw_pos).reshape(lead + (66,)),
+        (vel_step.reshape(lead + (66,)) + grad[..., rep.VELOCITIES]),
+        grad[..., rep.ROTATIONS.start:],
+    ], axis=-1)
+
+
+def _precondition(net: Net, config: SpaceConfig):
+    return (lambda g: rigid_precondition(g, net.stats)) if config.rigid_guidance else None
+
+
 def _denoise_fn(apply, net: Net):
     return lambda x, t, c: apply(net.params, x, t, c)
 
@@ -187,7 +219,8 @@ def generate_group(apply, net: Net, key: jax.Array, history: jax.Array, real: ja
         guidance_fn = lambda x0: guidance_objective(x0, frame, real, targets, net, config)  # noqa: E731
     sampler_config = dataclasses.replace(config.sampler, guidance_scale=config.guidance_scale)
     x0 = smp.sample(_denoise_fn(apply, net), key, observed, mask, sampler_config, net.motion_type,
-                    guidance_fn=guidance_fn, schedule=net.schedule, null_motion_type=net.null_type)
+                    guidance_fn=guidance_fn, schedule=net.schedule, null_motion_type=net.null_type,
+                    guidance_precondition=_precondition(net, config))
     return rep.features_to_world(rep.denormalize(x0, net.stats), frame)
 
 
@@ -341,7 +374,7 @@ def _parallel(apply, net, keys, members, hist, member_real, valid, frames, exter
                 return lambda z: guidance_objective(z, frame, real, targets, net, config)
 
             x0 = jax.vmap(lambda x, mem, real, y, o, m: smp.guide(
-                x, guide_one(x, mem, real, y, o), guide_config.guidance_scale, m))(
+                x, guide_one(x, mem, real, y, o), guide_config.guidance_scale, m, _precondition(net, config)))(
                 x0, members, member_real, slot_frame.yaw, slot_frame.origin, mask)
         x_prev = ddim_step(net.schedule, x_t, x0, t, t_prev, 0.0, None)
         return x_prev, None

@@ -1,0 +1,1 @@
+"""The transition planner (SPEC §5): a permutation-aware policy network and PPO."""

@@ -1,0 +1,86 @@
+"""The transition planner's network (SPEC §5): a permutation-aware policy over re-groupings.
+
+Each character's observation is encoded by one shared MLP; each possible *block* (the 6 pairs
+and the 4 singles) gets a score from its members' encodings (symmetric in the two members),
+their relative geometry and whether they dance together now; a re-grouping's logit is the sum
+of its blocks' scores plus a learned multiple of how often it was used in the novelty window.
+Permuting the characters therefore permutes the action probabilities the same way. The value
+head reads permutation-invariant pooled encodings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mcia.interaction import groups as G
+from mcia.interaction.env import Observation
+
+_PAIRS = jnp.asarray(G.BLOCKS[:6])  # [6, 2]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    hidden: int = 64
+    layers: int = 2
+
+
+def _mlp(x, hidden: int, layers: int, out: int, name: str, final_scale: float = 1.0):
+    for i in range(layers):
+        x = nn.tanh(nn.Dense(hidden, name=f"{name}_{i}")(x))
+    return nn.Dense(out, kernel_init=nn.initializers.orthogonal(final_scale), name=f"{name}_out")(x)
+
+
+class Planner(nn.Module):
+    """``obs -> (distrax.Categorical over the 10 re-groupings, value)`` for one unit; ``vmap``
+    (or leading batch dims through ``jax.vmap``) for many."""
+
+    config: PlannerConfig = PlannerConfig()
+
+    @nn.compact
+    def __call__(self, obs: Observation):
+        chex.assert_rank(obs.characters, 2)
+        c = self.config
+        x = obs.characters  # [4, D]
+        # Pelvis positions/velocities are metres and m/s; poses are metres: one scale is fine.
+        h = x
+        for i in range(c.layers):
+            h = nn.tanh(nn.Dense(c.hidden, name=f"character_{i}")(h))  # [4, H]
+        context = jnp.mean(h, axis=0)  # permutation invariant
+
+        a, b = _PAIRS[:, 0], _PAIRS[:, 1]
+        pelvis = x[:, 0:2]
+        facing = x[:, 2:4]
+        dist = jnp.linalg.norm(pelvis[a] - pelvis[b], axis=-1, keepdims=True)
+        facing_dot = jnp.sum(facing[a] * facing[b], axis=-1, keepdims=True)
+        together = obs.partner[a, b][:, None]
+        pair_in = jnp.concatenate([h[a] + h[b], h[a] * h[b], dist, facing_dot, together,
+                                   jnp.broadcast_to(context, (6, c.hidden))], axis=-1)
+        pair_scores = _mlp(pair_in, c.hidden, 1, 1, "pair", 0.01)[:, 0]  # [6]
+        single = (1.0 - obs.partner.sum(axis=1))[:, None]  # 1 when dancing alone now
+        single_in = jnp.concatenate([h, single, jnp.broadcast_to(context, (4, c.hidden))], axis=-1)
+        single_scores = _mlp(single_in, c.hidden, 1, 1, "single", 0.01)[:, 0]  # [4]
+        blocks = jnp.concatenate([pair_scores, single_scores])  # BLOCKS order
+        recent_weight = self.param("recent_weight", nn.initializers.zeros, ())
+        logits = jnp.asarray(G.BLOCK_MEMBERSHIP) @ blocks + recent_weight * obs.recent
+
+        pooled = jnp.concatenate([context, jnp.max(h, axis=0), jnp.sort(obs.recent)[::-1],
+                                  obs.progress[None], jnp.sum(obs.partner)[None] / 4.0])
+        value = _mlp(pooled, c.hidden, c.layers, 1, "value", 1.0)[0]
+        return distrax.Categorical(logits=logits), value
+
+
+def permute_observation(obs: Observation, perm: jax.Array, perm_index: int) -> Observation:
+    """The observation with the characters relabelled: new character ``perm[c]`` is old ``c``.
+    ``perm_index`` is its row in ``groups.PERMUTATIONS`` (for mapping the action counts)."""
+    inv = jnp.argsort(perm)
+    characters = obs.characters[inv]
+    partner = obs.partner[inv][:, inv]
+    mapped = jnp.asarray(G.PERMUTED_ACTION)[perm_index]  # old action -> new action
+    recent = jnp.zeros_like(obs.recent).at[mapped].set(obs.recent)
+    return Observation(characters, partner, recent, obs.progress)

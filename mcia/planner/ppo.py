@@ -1,0 +1,205 @@
+"""PPO for the transition planner, in the purejaxrl style (SPEC §5).
+
+``make_train(config, env, env_params)`` returns pure functions: ``init(key) -> RunnerState``,
+``update(runner) -> (runner, metrics)`` (one PPO update: a ``lax.scan`` over environment steps
+with ``vmap`` over environments, the GAE scan, epochs and minibatches), ``train_chunk(runner,
+n)`` (a ``lax.scan`` of ``n`` updates) and ``train(key)`` (init and the scan over all updates: one
+compiled program). Long runs call ``train_chunk`` from a loop that shows progress and writes
+checkpoints between chunks; the maths is the same function either way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
+
+from mcia.planner.network import Planner, PlannerConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 8
+    num_steps: int = 6  # environment steps per update and environment
+    num_updates: int = 24
+    update_epochs: int = 4
+    num_minibatches: int = 2
+    lr: float = 1e-3
+    anneal_lr: bool = True
+    gamma: float = 0.9
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: int = 64
+    layers: int = 2
+
+    def __post_init__(self):
+        if (self.num_envs * self.num_steps) % self.num_minibatches:
+            raise ValueError(f"num_envs * num_steps ({self.num_envs * self.num_steps}) must be divisible by "
+                             f"num_minibatches ({self.num_minibatches})")
+
+
+class Transition(NamedTuple):
+    done: jax.Array
+    action: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    log_prob: jax.Array
+    obs: Any
+    info: Any
+
+
+class RunnerState(NamedTuple):
+    train_state: TrainState
+    env_state: Any
+    obs: Any
+    key: jax.Array
+    update: jax.Array
+
+
+def gae(values: jax.Array, rewards: jax.Array, dones: jax.Array, last_value: jax.Array,
+        gamma: float, lam: float) -> tuple[jax.Array, jax.Array]:
+    """Generalised advantage estimation by a reverse ``lax.scan`` over time.
+
+    values, rewards, dones ``[T, ...]`` (``dones[t]``: the episode ended with step t),
+    last_value ``[...]`` (value of the observation after the last step). -> (advantages,
+    returns) ``[T, ...]``."""
+    chex.assert_equal_shape([values, rewards, dones])
+
+    def body(carry, x):
+        next_adv, next_value = carry
+        value, reward, done = x
+        not_done = 1.0 - done.astype(jnp.float32)
+        delta = reward + gamma * next_value * not_done - value
+        adv = delta + gamma * lam * not_done * next_adv
+        return (adv, value), adv
+
+    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (values, rewards, dones), reverse=True)
+    return adv, adv + values
+
+
+def ppo_loss(params, apply_fn, batch: Transition, advantages: jax.Array, targets: jax.Array, config: PPOConfig):
+    """Clipped surrogate + clipped value loss - entropy bonus. -> (total, (value, actor, entropy))."""
+    pi, value = jax.vmap(lambda o: apply_fn(params, o))(batch.obs)
+    log_prob = pi.log_prob(batch.action)
+    value_clipped = batch.value + jnp.clip(value - batch.value, -config.clip_eps, config.clip_eps)
+    value_loss = 0.5 * jnp.maximum((value - targets) ** 2, (value_clipped - targets) ** 2).mean()
+    ratio = jnp.exp(log_prob - batch.log_prob)
+    adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    actor = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - config.clip_eps, 1.0 + config.clip_eps) * adv).mean()
+    entropy = pi.entropy().mean()
+    total = actor + config.vf_coef * value_loss - config.ent_coef * entropy
+    return total, (value_loss, actor, entropy)
+
+
+def make_network(config: PPOConfig) -> Planner:
+    return Planner(PlannerConfig(hidden=config.hidden, layers=config.layers))
+
+
+def make_train(config: PPOConfig, env, env_params):
+    """-> an object with pure ``init``, ``update``, ``train_chunk`` and ``train``."""
+    network = make_network(config)
+    batch_size = config.num_envs * config.num_steps
+    minibatch = batch_size // config.num_minibatches
+
+    def lr_schedule(count):
+        total = config.num_updates * config.update_epochs * config.num_minibatches
+        frac = 1.0 - jnp.minimum(count, total) / total
+        return config.lr * frac if config.anneal_lr else config.lr
+
+    def init(key: jax.Array) -> RunnerState:
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, config.num_envs), env_params)
+        params = network.init(k_net, jax.tree_util.tree_map(lambda x: x[0], obs))
+        tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr_schedule, eps=1e-5))
+        ts = TrainState.create(apply_fn=network.apply, params=params, tx=tx)
+        return RunnerState(ts, env_state, obs, k_run, jnp.int32(0))
+
+    def env_step(runner: RunnerState, _):
+        ts, env_state, obs, key, n = runner
+        key, k_act, k_env = jax.random.split(key, 3)
+        pi, value = jax.vmap(lambda o: network.apply(ts.params, o))(obs)
+        action = pi.sample(seed=k_act)
+        log_prob = pi.log_prob(action)
+        obs2, env_state, reward, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, config.num_envs), env_state, action, env_params)
+        return RunnerState(ts, env_state, obs2, key, n), Transition(done, action, value, reward, log_prob, obs, info)
+
+    def update(runner: RunnerState, _=None):
+        runner, traj = jax.lax.scan(env_step, runner, None, config.num_steps)
+        _, last_value = jax.vmap(lambda o: network.apply(runner.train_state.params, o))(runner.obs)
+        advantages, targets = gae(traj.value, traj.reward, traj.done, last_value, config.gamma, config.gae_lambda)
+
+        def epoch(carry, _):
+            ts, key = carry
+            key, k_perm = jax.random.split(key)
+            flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_size,) + x.shape[2:]), (traj, advantages, targets))
+            perm = jax.random.permutation(k_perm, batch_size)
+            shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((config.num_minibatches, minibatch) + x.shape[1:]), flat)
+
+            def minibatch_step(ts, mb):
+                t, adv, tgt = mb
+                grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+                (loss, aux), grads = grad_fn(ts.params, network.apply, t, adv, tgt, config)
+                return ts.apply_gradients(grads=grads), (loss, *aux)
+
+            ts, losses = jax.lax.scan(minibatch_step, ts, shuffled)
+            return (ts, key), losses
+
+        (ts, key), losses = jax.lax.scan(epoch, (runner.train_state, runner.key), None, config.update_epochs)
+        done = traj.done.astype(jnp.float32)
+        finished = jnp.maximum(done.sum(), 1.0)
+        metrics = {
+            "update": runner.update + 1,
+            "mean_reward": traj.reward.mean(),
+            "r_smooth": traj.info["r_smooth"].mean(),
+            "r_div": traj.info["r_div"].mean(),
+            "episode_return": jnp.sum(traj.info["episode_return"] * done) / finished,
+            "episodes": done.sum(),
+            "loss": losses[0].mean(),
+            "value_loss": losses[1].mean(),
+            "actor_loss": losses[2].mean(),
+            "entropy": losses[3].mean(),
+        }
+        return RunnerState(ts, runner.env_state, runner.obs, key, runner.update + 1), metrics
+
+    def train_chunk(runner: RunnerState, updates: int):
+        return jax.lax.scan(update, runner, None, updates)
+
+    def train(key: jax.Array):
+        return train_chunk(init(key), config.num_updates)
+
+    return _Train(init, update, train_chunk, train, network)
+
+
+class _Train(NamedTuple):
+    init: Any
+    update: Any
+    train_chunk: Any
+    train: Any
+    network: Planner
+
+
+def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_clips: int):
+    """Mean undiscounted return of ``policy(key, obs) -> action`` over ``episodes`` episodes run
+    in parallel (one vmapped, scanned program). -> returns ``[episodes]``."""
+    k_reset, k_run = jax.random.split(key)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes), env_params)
+
+    def step(carry, k):
+        obs, state, total = carry
+        k_pol, k_env = jax.random.split(k)
+        action = jax.vmap(policy)(jax.random.split(k_pol, episodes), obs)
+        obs, state, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, episodes), state, action, env_params)
+        return (obs, state, total + reward), None
+
+    (_, _, total), _ = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)), jax.random.split(k_run, episode_clips))
+    return total

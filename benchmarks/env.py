@@ -1,0 +1,229 @@
+"""Speed of the planner's environment and of scene clips on this CPU (issue 4, item 5).
+
+    python -m benchmarks.env [--model PATH] [--envs 1 8 32] [--characters 4 16 64] [--ddim-steps 20]
+
+The model: ``--model`` when given; else the built-in one (``pretrained.DEFAULT_MODEL_PATH``)
+when installed; else ``--fallback-model`` (``runs/salsa_w256/model.msgpack``, the salsa training
+run) when it exists; else the ``DenoiserConfig`` CPU default with random parameters. Which one
+ran is printed and recorded.
+
+Environment: ``reset``'s bank is drawn with ``env.generate_bank`` (``--bank`` windows) and
+``r_smooth``'s sigma^2 is ``env.data_seam_sigma2`` on a few real windows (the cached duet
+dataset; a constant when the data is missing). For each batch size, ``jit(vmap(env.step))`` is
+compiled ahead of time (its compile time reported apart), run once to warm up, then timed over
+``--steps`` steps (a step slower than ``LONG_S`` is its own average: no more are run).
+
+Scene clip: a scene of N characters whose windows are bank windows placed on the start grid
+(everyone observed), one ``jit(scene.scene_clip)`` under random re-groupings, compiled ahead,
+warmed up and timed the same way.
+
+Prints, last, one JSON line: ``env_steps_per_s_<B>`` for each batch size, ``scene_clip_s_<N>``
+for each scene size, their compile seconds, the model used and the DDIM steps.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+LONG_S = 20.0  # a call this slow is timed once: repeating it only costs minutes
+SIGMA2_FALLBACK = 1.0e3  # (m/s^2)^2, when no real window is at hand (timings do not depend on it)
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """Mirrored one to one on the command line."""
+
+    model: str = ""  # a model.msgpack; empty: built-in, else fallback_model, else random
+    fallback_model: str = "runs/salsa_w256/model.msgpack"
+    envs: tuple[int, ...] = (1, 8, 32)
+    characters: tuple[int, ...] = (4, 16, 64)
+    steps: int = 2  # timed environment steps per batch size (after one warm-up step)
+    scene_repeats: int = 1  # timed scene clips per size (after one warm-up clip)
+    ddim_steps: int = 20  # SamplerConfig's default, as experiments.generate uses
+    order: str = "sequential"  # or parallel
+    bank: int = 8
+    data_dir: str = "../shared/data/cmu_duets"
+    data_cache: str = "data"
+    sigma_windows: int = 32
+    seed: int = 0
+
+
+def choose_model(config: BenchConfig):
+    """(description, TwoCharacterModel) by the precedence in the module docstring."""
+    from benchmarks.sampler import random_model
+    from mcia.diffusion import pretrained
+    from mcia.diffusion.denoiser import DenoiserConfig
+
+    if config.model:
+        return f"model {config.model}", pretrained.load_model(config.model)
+    if pretrained.DEFAULT_MODEL_PATH.is_file():
+        return f"built-in model {pretrained.DEFAULT_MODEL_PATH}", pretrained.load_default()
+    if config.fallback_model and Path(config.fallback_model).is_file():
+        return f"checkpoint {config.fallback_model}", pretrained.load_model(config.fallback_model)
+    return "CPU default config, random parameters", random_model(DenoiserConfig.cpu_default(num_motion_types=1))
+
+
+def seam_sigma2(config: BenchConfig, seam: int) -> tuple[float, str]:
+    """sigma^2 of r_smooth from real windows, or the fallback constant. -> (value, source)."""
+    from mcia.data.dataset import DatasetConfig, prepare
+    from mcia.interaction.env import data_seam_sigma2
+
+    try:
+        data, _, _ = prepare(DatasetConfig(bvh_dir=config.data_dir, out=config.data_cache))
+    except (OSError, ValueError) as e:
+        return SIGMA2_FALLBACK, f"constant (no data: {str(e).splitlines()[0][:80]})"
+    windows = data.test if len(data.test) else data.train
+    pick = np.linspace(0, len(windows) - 1, min(config.sigma_windows, len(windows))).astype(int)
+    return data_seam_sigma2(windows[pick], seam), f"data ({len(pick)} windows)"
+
+
+def timed_calls(fn, repeats: int) -> tuple[float, int]:
+    """Warm up once, then mean seconds of ``repeats`` calls (of the warm-up call alone when it is
+    slower than ``LONG_S``). ``fn`` blocks until its result is ready. -> (seconds, calls timed)."""
+    t = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t
+    if first > LONG_S or repeats < 1:
+        return first, 1
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.mean(times)), repeats
+
+
+def env_point(env, params, batch: int, config: BenchConfig) -> dict:
+    """Compile and time ``jit(vmap(env.step))`` over ``batch`` environments."""
+    import jax
+    import jax.numpy as jnp
+
+    key = jax.random.PRNGKey(config.seed)
+    k_reset, k_run = jax.random.split(key)
+    _, states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(k_reset, batch), params)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    actions = jnp.zeros((batch,), jnp.int32)
+    keys = jax.random.split(k_run, batch)
+    t = time.perf_counter()
+    compiled = step.lower(keys, states, actions, params).compile()
+    compile_s = time.perf_counter() - t
+    carry = {"state": states, "key": k_run}
+
+    def one_step():
+        k_act, k_step, carry["key"] = jax.random.split(carry["key"], 3)
+        acts = jax.random.randint(k_act, (batch,), 0, env.num_actions)
+        out = compiled(jax.random.split(k_step, batch), carry["state"], acts, params)
+        jax.block_until_ready(out)
+        carry["state"] = out[1]
+
+    seconds, timed = timed_calls(one_step, config.steps)
+    return {"envs": batch, "compile_s": round(compile_s, 2), "step_s": round(seconds, 3), "steps_timed": timed,
+            "env_steps_per_s": round(batch / seconds, 3)}
+
+
+def placed_scene(characters: int, bank, space, seed: int):
+    """A scene whose every pair stands on the start grid with a bank window as its last clip."""
+    import jax
+    import jax.numpy as jnp
+
+    from mcia.interaction import scene as SC
+
+    scene, _ = SC.empty_scene(characters, space)
+    capacity = scene.real.shape[0]
+    yaw, origin = SC.placement_frames(characters, capacity, key=jax.random.PRNGKey(seed))
+    pick = jnp.arange(capacity // 2) % bank.shape[0]
+    windows = jax.vmap(SC.place_window)(bank[pick], jnp.asarray(yaw), jnp.asarray(origin))
+    window = windows.reshape((capacity,) + windows.shape[2:])
+    return scene._replace(window=window, observed=scene.real)
+
+
+def scene_point(apply, net, bank, characters: int, space, config: BenchConfig) -> dict:
+    """Compile and time one ``jit(scene_clip)`` for a scene of ``characters``."""
+    import jax
+
+    from mcia.interaction import scene as SC
+
+    scene = placed_scene(characters, bank, space, config.seed)
+    key = jax.random.PRNGKey(config.seed + characters)
+    actions = SC.random_policy(key, scene)
+    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(apply, n, k, s, a, space))
+    t = time.perf_counter()
+    compiled = clip.lower(net, key, scene, actions).compile()
+    compile_s = time.perf_counter() - t
+    seconds, timed = timed_calls(lambda: jax.block_until_ready(compiled(net, key, scene, actions)),
+                                 config.scene_repeats)
+    return {"characters": characters, "units": int(scene.units.shape[0]), "compile_s": round(compile_s, 2),
+            "clip_s": round(seconds, 3), "clips_timed": timed}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from mcia.cli import parse_config
+
+    config = parse_config(BenchConfig, argv, description=__doc__)
+    if not config.envs or min(config.envs) < 1 or not config.characters or min(config.characters) < 2:
+        raise ValueError(f"--envs must be >= 1 and --characters >= 2, got {config.envs} and {config.characters}")
+
+    import jax
+    import jax.numpy as jnp
+
+    from mcia.diffusion.sampler import SamplerConfig
+    from mcia.interaction import env as E
+    from mcia.interaction.space import SpaceConfig, net_from_model
+
+    name, model = choose_model(config)
+    print(f"model: {name} (width {model.config.width}, {model.config.blocks} blocks); "
+          f"device: {jax.devices()[0].platform}", flush=True)
+    apply, net = net_from_model(model)
+    space = SpaceConfig(order=config.order, sampler=SamplerConfig(num_steps=config.ddim_steps))
+    if space.window > model.config.max_frames:
+        raise ValueError(f"window {space.window} frames is longer than the model's max_frames "
+                         f"{model.config.max_frames}")
+
+    t = time.perf_counter()
+    bank = jax.block_until_ready(E.generate_bank(apply, net, jax.random.PRNGKey(config.seed), config.bank, space))
+    bank_s = time.perf_counter() - t
+    sigma2, sigma_source = seam_sigma2(config, space.observed)
+    print(f"bank: {config.bank} windows in {bank_s:.1f} s (compile included); r_smooth sigma^2 {sigma2:.4g} "
+          f"from {sigma_source}", flush=True)
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(sigma2), pair_distance=jnp.float32(2.5))
+    env = E.InteractionEnv(apply, space)
+
+    result: dict = {}
+    for batch in config.envs:
+        point = env_point(env, params, batch, config)
+        print(f"env x{batch}: compile {point['compile_s']} s, {point['step_s']} s a step "
+              f"({point['steps_timed']} timed), {point['env_steps_per_s']} env steps/s", flush=True)
+        result[f"env_steps_per_s_{batch}"] = point["env_steps_per_s"]
+        result[f"env_compile_s_{batch}"] = point["compile_s"]
+    for n in config.characters:
+        point = scene_point(apply, net, bank, n, space, config)
+        print(f"scene N={n} ({point['units']} units): compile {point['compile_s']} s, one clip {point['clip_s']} s "
+              f"({point['clips_timed']} timed)", flush=True)
+        result[f"scene_clip_s_{n}"] = point["clip_s"]
+        result[f"scene_compile_s_{n}"] = point["compile_s"]
+    if 16 in config.characters and 64 in config.characters:
+        result["scene_clip_ratio_64_16"] = round(result["scene_clip_s_64"] / result["scene_clip_s_16"], 2)
+    result.update({
+        "model": name,
+        "ddim_steps": config.ddim_steps,
+        "order": config.order,
+        "window": space.window,
+        "observed": space.observed,
+        "bank": config.bank,
+        "bank_s": round(bank_s, 2),
+        "smooth_sigma2": round(float(sigma2), 4),
+        "device": jax.devices()[0].platform,
+    })
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    from mcia.cli import run_main
+
+    run_main(main)

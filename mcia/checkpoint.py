@@ -28,6 +28,7 @@ def save(path: str | os.PathLike, tree: Any, meta: dict | None = None) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     with os.fdopen(fd, "wb") as f:
         f.write(payload)
+    os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is an ordinary file
     os.replace(tmp, path)
     return path
 

@@ -561,8 +561,6 @@ def test_scene_not_multiple_of_four_and_adding_characters(net, monkeypatch):
     np.testing.assert_array_equal(scene4.observed, np.ones(8))
 
 
-@pytest.mark.xfail(strict=True, reason="scene.external_targets counts characters with no history yet "
-                   "(the empty scene's zero windows) as targets at the world origin")
 def test_first_clip_has_no_phantom_targets(net):
     """In a scene's first clip nobody has moved yet, so a unit has no other-unit targets: unit 0
     (its pair 0 at the world origin) must come out the same whether unit 1 (20 m away) holds

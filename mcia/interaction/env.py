@@ -89,7 +89,8 @@ def unit_frame(positions: jax.Array) -> rep.CanonicalFrame:
     return rep.CanonicalFrame(yaw, centre)
 
 
-def observe(state: EnvState, params: EnvParams) -> Observation:
+def observe(state: EnvState, episode_clips: int) -> Observation:
+    """The unit's observation; ``episode_clips`` scales the progress feature."""
     pos = rep.features_to_positions(state.window)  # [4, W, 22, 3]
     frame = unit_frame(pos[:, -1])
     local = rep.to_canonical(pos, frame)
@@ -104,7 +105,7 @@ def observe(state: EnvState, params: EnvParams) -> Observation:
     valid = state.recent >= 0
     recent = jnp.sum((state.recent[:, None] == jnp.arange(G.NUM_ACTIONS)[None]) * valid[:, None], axis=0)
     return Observation(characters, partner, recent.astype(jnp.float32),
-                       state.t.astype(jnp.float32) / params.episode_clips)
+                       state.t.astype(jnp.float32) / episode_clips)
 
 
 def place_first_clip(key: jax.Array, params: EnvParams) -> jax.Array:
@@ -136,7 +137,7 @@ class InteractionEnv:
         window = place_first_clip(key, params)
         state = EnvState(window, jnp.int32(0), jnp.full((params.novelty_window,), -1, jnp.int32).at[0].set(0),
                          jnp.int32(0), jnp.float32(0.0))
-        return observe(state, params), state
+        return observe(state, params.episode_clips), state
 
     def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
         """-> (obs, state, reward, done, info); auto-resets when the episode ends."""
@@ -161,7 +162,7 @@ class InteractionEnv:
         next_state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
         info = {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d,
                 "episode_return": stepped.episode_return, "transitions": G.transitions(state.action, action)}
-        return observe(next_state, params), next_state, reward, done, info
+        return observe(next_state, params.episode_clips), next_state, reward, done, info
 
 
 def data_seam_sigma2(windows: np.ndarray, seam: int) -> float:

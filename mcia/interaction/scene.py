@@ -11,6 +11,7 @@ from the other units' characters through their previous clip.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -30,7 +31,9 @@ class Scene(NamedTuple):
     window: ``[C, W, 262]`` each slot's last window, world features (its last H frames are what
     the next clip observes); real: ``[C]`` 1 for characters of the scene; observed: ``[C]`` 1
     once a character has a history (0 before its first clip); units: ``[U, 4]`` slot indices of
-    each planning unit (C = 4U); partner: ``[C]`` each slot's current partner slot, -1 single.
+    each planning unit (C = 4U); partner: ``[C]`` each slot's current partner slot, -1 single;
+    recent: ``[U, K]`` each unit's last K re-groupings, newest first (-1 none; what a planner's
+    novelty feature reads; reset when units are re-formed).
     """
 
     window: jax.Array
@@ -38,6 +41,16 @@ class Scene(NamedTuple):
     observed: jax.Array
     units: jax.Array
     partner: jax.Array
+    recent: jax.Array
+
+
+NOVELTY_WINDOW = 3  # re-groupings a unit remembers (the environment's novelty window)
+
+
+def fresh_recent(partner: jax.Array, units: jax.Array, window: int = NOVELTY_WINDOW) -> jax.Array:
+    """``[U, K]`` holding only each unit's current grouping."""
+    current = unit_actions(partner, units)
+    return jnp.full((units.shape[0], window), -1, jnp.int32).at[:, 0].set(current)
 
 
 def capacity_for(characters: int) -> int:
@@ -118,7 +131,9 @@ def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, con
     """
     u = scene.units.shape[0]
     chex.assert_shape(actions, (u,))
-    external = external_targets(scene.window, scene.real, scene.units, config)
+    # A slot still holding the empty scene's zero window was neither generated nor placed.
+    placed = jnp.any(scene.window[:, -config.observed:] != 0, axis=(1, 2)).astype(jnp.float32)
+    external = external_targets(scene.window, scene.real * placed, scene.units, config)
     history = scene.window[:, -config.observed:][scene.units]  # [U, 4, H, 262]
     keys = jax.random.split(key, u)
 
@@ -138,7 +153,8 @@ def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, con
     partner = apply_actions(scene.partner, scene.units, actions)
     # Only real characters have partners (a real one grouped with a filler dances alone).
     partner = jnp.where((scene.real > 0) & (scene.real[jnp.maximum(partner, 0)] > 0) & (partner >= 0), partner, -1)
-    scene = Scene(new_window, scene.real, scene.real, scene.units, partner)
+    recent = jnp.concatenate([actions[:, None], scene.recent[:, :-1]], axis=1)
+    scene = Scene(new_window, scene.real, scene.real, scene.units, partner, recent)
     return scene, new_window[:, config.observed:]
 
 
@@ -181,8 +197,9 @@ def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = Non
     partner = np.where(real > 0, partner, -1).astype(np.int32)
     units = np.arange(capacity, dtype=np.int32).reshape(-1, 4)
     window = jnp.zeros((capacity, config.window, rep.FEATURE_DIM), jnp.float32)
-    return Scene(window, jnp.asarray(real), jnp.zeros(capacity, jnp.float32), jnp.asarray(units),
-                 jnp.asarray(partner)), real
+    units, partner = jnp.asarray(units), jnp.asarray(partner)
+    return Scene(window, jnp.asarray(real), jnp.zeros(capacity, jnp.float32), units, partner,
+                 fresh_recent(partner, units)), real
 
 
 def first_clip_frames(yaw: np.ndarray, origin: np.ndarray) -> rep.CanonicalFrame:
@@ -233,8 +250,9 @@ def add_characters(scene: Scene, count: int, templates: jax.Array, yaw: np.ndarr
     observed[slots] = 0.0
     hips = np.asarray(hips_xz(window[:, -1:]))[:, 0]
     units = form_units(hips, new_real)
-    return Scene(window, jnp.asarray(new_real.astype(np.float32)), jnp.asarray(observed), jnp.asarray(units),
-                 jnp.asarray(partner))
+    units, partner = jnp.asarray(units), jnp.asarray(partner)
+    return Scene(window, jnp.asarray(new_real.astype(np.float32)), jnp.asarray(observed), units, partner,
+                 fresh_recent(partner, units, scene.recent.shape[1]))
 
 
 def random_policy(key: jax.Array, scene: Scene, matchings_only: bool = False) -> jax.Array:
@@ -289,6 +307,7 @@ def start_scene(apply, net, key: jax.Array, characters: int, config: SpaceConfig
     return scene, first
 
 
+@functools.lru_cache(maxsize=16)
 def _first_clip(apply, config: SpaceConfig):
     return jax.jit(lambda net, key, scene, actions, frames: scene_clip(apply, net, key, scene, actions, config,
                                                                         frames=frames))

@@ -357,6 +357,9 @@ def _parallel(apply, net, keys, members, hist, member_real, valid, frames, exter
         tt = jnp.full((s_count,), t, jnp.int32)
         types = jnp.full((s_count,), net.motion_type, jnp.int32)
         x0 = denoise(x_t, tt, types)  # the network batched over groups
+        if sc.cfg_scale != 1.0:
+            x0_null = denoise(x_t, tt, jnp.full((s_count,), net.null_type, jnp.int32))
+            x0 = x0_null + sc.cfg_scale * (x0 - x0_null)
         x0 = jax.vmap(smp.inpaint)(x0, observed, mask)
         if use_guidance:
             world = jax.vmap(lambda x, y, o: rep.to_world(
@@ -376,7 +379,8 @@ def _parallel(apply, net, keys, members, hist, member_real, valid, frames, exter
             x0 = jax.vmap(lambda x, mem, real, y, o, m: smp.guide(
                 x, guide_one(x, mem, real, y, o), guide_config.guidance_scale, m, _precondition(net, config)))(
                 x0, members, member_real, slot_frame.yaw, slot_frame.origin, mask)
-        x_prev = ddim_step(net.schedule, x_t, x0, t, t_prev, 0.0, None)
+        noise = jax.random.normal(k, x_t.shape, x_t.dtype) if sc.eta > 0.0 else None
+        x_prev = ddim_step(net.schedule, x_t, x0, t, t_prev, sc.eta, noise)
         return x_prev, None
 
     steps = (jnp.asarray(timesteps), previous, jax.random.split(step_key, sc.num_steps))

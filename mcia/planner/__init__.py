@@ -1,1 +1,60 @@
-"""The transition planner (SPEC §5): a permutation-aware policy network and PPO."""
+"""The transition planner (SPEC §5): a permutation-aware policy network and PPO.
+
+A trained planner is a checkpoint with ``meta["kind"] == "planner"`` (written by
+``experiments.ppo``); :func:`load_policy` turns it into a scene policy
+``(key, scene) -> actions [U]`` for ``mcia.interaction.scene.rollout``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from mcia import checkpoint
+from mcia.interaction import env as E
+from mcia.interaction import scene as SC
+from mcia.planner.network import Planner, PlannerConfig
+
+DEFAULT_PLANNER_PATH = Path(__file__).resolve().parents[1] / "assets" / "planner" / "planner.msgpack"
+
+
+def scene_observations(scene: SC.Scene, episode_clips: int = 6) -> E.Observation:
+    """Each unit's observation, as the environment builds it. -> leading axis ``[U]``."""
+    actions = SC.unit_actions(scene.partner, scene.units)
+    windows = scene.window[scene.units]  # [U, 4, W, 262]
+
+    def one(window, action, recent):
+        state = E.EnvState(window, action, recent, jnp.int32(0), jnp.float32(0.0))
+        return E.observe(state, episode_clips)
+
+    return jax.vmap(one)(windows, actions, scene.recent)
+
+
+def load_planner(path: str | Path) -> tuple[Planner, dict, dict]:
+    """-> (network, params, meta) of a planner checkpoint; a clear error for other files."""
+    path = Path(path)
+    raw, meta = checkpoint.load(path)
+    if meta.get("kind") != "planner":
+        raise ValueError(f"{path}: not a planner checkpoint (kind {meta.get('kind')!r})")
+    cfg = PlannerConfig(**meta["planner"])
+    network = Planner(cfg)
+    return network, raw["params"], meta
+
+
+def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
+    """A scene policy ``(key, scene) -> actions [U]`` from a planner checkpoint: the most
+    likely re-grouping per unit (``greedy``) or a sample."""
+    network, params, meta = load_planner(path)
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    episode_clips = int(meta.get("episode_clips", 6))
+    matchings_only = bool(meta.get("matchings_only", False))
+
+    def policy(key, scene):
+        obs = scene_observations(scene, episode_clips)
+        pi, _ = jax.vmap(lambda o: network.apply(params, o))(obs)
+        actions = pi.mode() if greedy else pi.sample(seed=key)
+        return jnp.minimum(actions, 2) if matchings_only else actions
+
+    return policy

@@ -1,0 +1,109 @@
+"""Ship a trained two-character model as the built-in default (float16, with its record).
+
+    python -m experiments.ship_model --run runs/salsa_w256 [--out mcia/assets/salsa]
+
+Reads ``RUN/model.msgpack`` (EMA parameters) and ``RUN/log.csv``, adds what later stages need
+(the data's seam jerk energy, the sigma^2 of the planner's smoothness reward) and the training
+record (command, steps, final losses, SHA-256 of the source files), writes
+``OUT/model.msgpack`` and ``OUT/TRAINING.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+from mcia.cli import parse_config, run_main
+from mcia.data.dataset import DatasetConfig, prepare
+from mcia.diffusion import pretrained
+from mcia.diffusion.train import TrainConfig
+from mcia.interaction.env import data_seam_sigma2
+from mcia.interaction.space import SpaceConfig
+
+MAX_BYTES = 20 * 1024 * 1024
+
+
+@dataclasses.dataclass(frozen=True)
+class ShipConfig:
+    run: str = "runs/salsa_w256"
+    out: str = str(pretrained.DEFAULT_MODEL_PATH.parent)
+
+
+def training_command(train_config: dict) -> str:
+    """The command line that reproduces a run (non-default flags only)."""
+    defaults = dataclasses.asdict(TrainConfig())
+    flags = [f"--{k.replace('_', '-')} {v}" for k, v in train_config.items() if defaults.get(k) != v]
+    return " ".join(["python -m experiments.train_diffusion"] + flags)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(ShipConfig, argv, description=__doc__)
+    run = Path(config.run)
+    model = pretrained.load_model(run / "model.msgpack")
+    meta = model.meta
+    tc = meta["train_config"]
+    with open(run / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    last = rows[-1]
+    vals = [r for r in rows if r["val_loss"]]
+    dataset, _, _ = prepare(DatasetConfig(bvh_dir=tc["bvh_dir"], out=tc["data_dir"], window=tc["window"],
+                                          stride=tc["stride"]))
+    seam = SpaceConfig().observed
+    sigma2 = data_seam_sigma2(dataset.train, seam)
+    record = {
+        "training_command": training_command(tc),
+        "steps": int(meta["step"]),
+        "final_train_loss": float(last["loss"]),
+        "final_val_loss": float(vals[-1]["val_loss"]) if vals else None,
+        "final_val_mse": float(vals[-1]["val_mse"]) if vals else None,
+        "train_seconds": float(last["seconds"]),
+        "source_sha256": meta["data"]["source_sha256"],
+        "held_out_pairs": meta["data"]["test_pairs"],
+        "data_seam_jerk_energy": sigma2,
+        "seam_frame": seam,
+    }
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = pretrained.save_model_file(out / "model.msgpack", model, record)
+    size = path.stat().st_size
+    if size > MAX_BYTES:
+        raise ValueError(f"{path}: {size / 1e6:.1f} MB is over the 20 MB a shipped model may have")
+    curve = "\n".join(f"| {r['step']} | {float(r['val_loss']):.4f} | {float(r['val_mse']):.4f} |" for r in vals)
+    (out / "TRAINING.md").write_text(f"""# The built-in two-character model (CMU salsa duets)
+
+Trained with
+
+    {record['training_command']}
+
+(resumable: the same command continues from `runs/.../checkpoint.msgpack`), then shipped with
+
+    python -m experiments.ship_model --run {config.run}
+
+- model: {json.dumps(dataclasses.asdict(model.config))}
+- motion types: {list(model.motion_types)} (null type for classifier-free guidance: {model.null_motion_type})
+- steps: {record['steps']} (batch {tc['batch_size']}, AdamW lr {tc['lr']}, warm-up {tc['warmup_steps']},
+  cosine decay, weight decay {tc['weight_decay']}, clip {tc['grad_clip']}, EMA {tc['ema_decay']})
+- final train loss {record['final_train_loss']:.4f}, validation loss {record['final_val_loss']:.4f}
+  (validation MSE {record['final_val_mse']:.4f}) on held-out pairs {record['held_out_pairs']}
+- training time: {record['train_seconds'] / 60:.0f} min on the 2-core CPU
+- parameters stored as float16 ({size / 1e6:.1f} MB); normalisation statistics float32
+- data seam jerk energy (sigma^2 of the planner's r_smooth): {sigma2:.2f}
+
+Validation loss (EMA parameters) over training:
+
+| step | validation loss | validation MSE |
+|---|---|---|
+{curve}
+
+Source files (SHA-256):
+
+""" + "\n".join(f"    {v}  {k}" for k, v in sorted(record["source_sha256"].items())) + "\n")
+    summary = {"path": str(path), "bytes": size, **{k: v for k, v in record.items() if k != "source_sha256"}}
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    run_main(main)

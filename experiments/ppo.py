@@ -68,16 +68,12 @@ def make_env(config: MainConfig, model):
     space = SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale,
                         sampler=SamplerConfig(num_steps=config.ddim_steps))
     env = E.InteractionEnv(apply, space)
-    meta = model.meta
-    sigma2 = meta.get("data_seam_jerk_energy")
-    if sigma2 is None:
-        raise ValueError(f"{config.model}: model has no 'data_seam_jerk_energy' in its meta (ship it with "
-                         f"experiments.ship_model)")
     bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed + 77), config.bank_size, space)
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(sigma2),
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1.0),
                          pair_distance=jnp.float32(config.pair_distance), episode_clips=config.episode_clips,
                          novelty_window=config.novelty_window, matchings_only=config.matchings_only)
-    return env, params
+    sigma2 = E.calibrate_smooth_sigma2(env, params, jax.random.PRNGKey(config.seed + 78))
+    return env, params.replace(smooth_sigma2=jnp.float32(sigma2))
 
 
 def ppo_config(config: MainConfig) -> ppo.PPOConfig:
@@ -168,6 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     compile_seconds = max(0.0, chunk_seconds[0] * first_n - steady * first_n) if chunk_seconds else 0.0
     train_seconds = (time.time() - t_start) - compile_seconds
     planner_meta = {"kind": "planner", "planner": {"hidden": pc.hidden, "layers": pc.layers},
+                    "smooth_sigma2": float(env_params.smooth_sigma2),
                     "episode_clips": config.episode_clips, "novelty_window": config.novelty_window,
                     "matchings_only": config.matchings_only, "config": dataclasses.asdict(config),
                     "model_step": model.meta.get("step")}
@@ -198,6 +195,8 @@ def main(argv: list[str] | None = None) -> dict:
         result[f"{name}_return_stderr"] = float(returns.std(ddof=1) / np.sqrt(len(returns)))
     result.update(
         eval_episodes=config.eval_episodes,
+        smooth_sigma2=float(env_params.smooth_sigma2),
+        data_seam_jerk_energy=model.meta.get("data_seam_jerk_energy"),
         eval_seconds=round(time.time() - t_eval, 1),
         train_seconds=round(train_seconds, 1),
         compile_seconds=round(compile_seconds, 1),

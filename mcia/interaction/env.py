@@ -189,3 +189,19 @@ def generate_bank(apply, net: Net, key: jax.Array, size: int, config: SpaceConfi
         return rep.denormalize(x0, net.stats)
 
     return draw(jax.random.split(key, size))
+
+
+def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Array, episodes: int = 16) -> float:
+    """``sigma^2`` of r_smooth from the model itself: the median seam energy ``D`` of a clip
+    in which every unit keeps its partners, over ``episodes`` reset scenes.
+
+    Generated seams are far rougher than mocap's (the data's D is two orders of magnitude
+    lower), so a data-scaled sigma^2 would make r_smooth vanish for every action; scaled to
+    the model's own continuation it scores a plain continuation ``exp(-1)`` and a rougher
+    re-grouping less, which is the comparison the planner has to make.
+    """
+    keys = jax.random.split(key, episodes)
+    _, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
+    _, _, _, _, info = step(keys, state, state.action, params)
+    return float(jnp.median(info["seam_jerk"]))

@@ -44,7 +44,8 @@ class GenerateConfig:
     facing: str = "random"  # random, centre or same
     order: str = "sequential"  # sequential (the paper's) or parallel
     guidance: bool = True
-    guidance_scale: float = 1.0
+    guidance_scale: float = 10.0
+    acc_weight: float = 3e-6
     tau: float = 1.0
     ddim_steps: int = 20
     video: str = "gif"
@@ -53,6 +54,7 @@ class GenerateConfig:
 
 def space_config(config: GenerateConfig) -> SpaceConfig:
     return SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale, guidance=config.guidance,
+                       acc_weight=config.acc_weight,
                        order=config.order, sampler=SamplerConfig(num_steps=config.ddim_steps))
 
 

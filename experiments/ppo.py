@@ -56,6 +56,7 @@ class MainConfig:
     pair_distance: float = 1.5
     ddim_steps: int = 8
     guidance_scale: float = 10.0
+    acc_weight: float = 3e-6
     tau: float = 1.0
     bank_size: int = 32
     matchings_only: bool = False
@@ -65,7 +66,7 @@ class MainConfig:
 
 def make_env(config: MainConfig, model):
     apply, net = net_from_model(model)
-    space = SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale,
+    space = SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale, acc_weight=config.acc_weight,
                         sampler=SamplerConfig(num_steps=config.ddim_steps))
     env = E.InteractionEnv(apply, space)
     bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed + 77), config.bank_size, space)

@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 H, NEW = 4, 6
 W = H + NEW
 # Guidance strong enough to dominate the random tiny model's output.
-CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=20.0, sampler=SamplerConfig(num_steps=2))
+CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=20.0, acc_weight=0.0, sampler=SamplerConfig(num_steps=2))
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)
 NO_EXTERNAL = S.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))

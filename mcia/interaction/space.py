@@ -44,9 +44,11 @@ class SpaceConfig:
     new: int = 30  # w: generated frames per clip (one second at 30 fps)
     tau: float = 1.0  # social-distance threshold of J_hip, metres (proxemics' personal space)
     hip_weight: float = 1.0  # lambda_hip
-    acc_weight: float = 0.0  # lambda_acc (J_acc in m/s^2, squared)
+    # lambda_acc (J_acc in (m/s^2)^2). At guidance scale 10: 3e-6 cut the seam jerk energy 3x,
+    # 1e-5 diverges (the quadratic's step is past its stability limit); see docs/DECISIONS.md.
+    acc_weight: float = 3e-6
     seam_frames: int = 5  # frames on each side of the seam that J_acc looks at
-    guidance_scale: float = 1.0
+    guidance_scale: float = 10.0  # measured: non-partner closeness 7.9 % off, 1.5 % at 3, 0.15 % at 10
     guidance: bool = True  # False: no cross-group guidance at all (the independent baseline)
     order: str = "sequential"  # or "parallel"
     sampler: smp.SamplerConfig = smp.SamplerConfig()

@@ -1,0 +1,578 @@
+"""The transition planner (issue 5): permutation equivariance of the policy, GAE, the PPO loss
+pieces, a tiny end-to-end ``train``, chunking and checkpoint resume, and ``experiments.ppo``
+end to end on a tiny model file.
+
+Everything model-driven runs a tiny denoiser (width 32, one block) with random parameters.
+The in-process environment uses windows of H = 4 observed + w = 6 new frames and 2 DDIM
+steps; ``experiments.ppo`` uses its own 40-frame windows (its SpaceConfig is not a flag) with
+1 DDIM step. Compilation dominates the cost, so each compiled function is built once in a
+module fixture and shared.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import shutil
+
+import distrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcia import checkpoint
+from mcia import representation as rep
+from mcia.data.skeleton import LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
+from mcia.diffusion import pretrained
+from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser
+from mcia.diffusion.sampler import SamplerConfig
+from mcia.interaction import env as E
+from mcia.interaction import groups as G
+from mcia.interaction import scene as SC
+from mcia.interaction import space as S
+from mcia.planner import load_planner, load_policy, network as N, ppo, scene_observations
+
+H, NEW = 4, 6
+W = H + NEW
+CFG = S.SpaceConfig(observed=H, new=NEW, sampler=SamplerConfig(num_steps=2))
+# max_frames 40 so that the same parameters also serve experiments.ppo's 10 + 30 frame windows.
+TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=40, num_motion_types=1, dropout=0.0)
+STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
+PPO = ppo.PPOConfig(num_envs=2, num_steps=2, num_updates=2, update_epochs=1, num_minibatches=1, hidden=16,
+                    layers=1)
+SIGMA2 = 1e8  # the random tiny model's seam jerk D is ~1e7-1e8 (m/s^2)^2; keeps r_smooth off 0
+KEY = jax.random.PRNGKey(0)
+
+variants = pytest.mark.parametrize("variant", [lambda f: f, jax.jit], ids=["eager", "jit"])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _cheap_compilation():
+    """These tests are compile bound (every program runs a handful of times at most): XLA's
+    cheaper optimisation level halves compile time. Every comparison below is between
+    programs compiled under the same setting; restored for the other modules."""
+    previous = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", previous)
+
+
+def assert_finite(tree):
+    for leaf in jax.tree_util.tree_leaves(tree):
+        assert np.all(np.isfinite(np.asarray(leaf))), "NaN or inf in an output"
+
+
+def _leaves(a, b):
+    """Paired leaves of two pytrees of the same layout. Their static parts may differ (a
+    TrainState's ``tx`` is a new closure in every trace), so leaves are compared, not trees."""
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    return zip(la, lb)
+
+
+def assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
+    for x, y in _leaves(a, b):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+def assert_trees_equal(a, b):
+    for x, y in _leaves(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+# --------------------------------------------------------------------------- synthetic motion
+
+
+def _body() -> np.ndarray:
+    """A standing skeleton ``[22, 3]`` at the origin facing +Z (left side at +X)."""
+    body = np.zeros((NUM_JOINTS, 3), np.float32)
+    body[:, 1] = np.linspace(0.9, 1.6, NUM_JOINTS)
+    body[:, 0] = np.linspace(-0.05, 0.05, NUM_JOINTS)
+    body[LEFT_HIP, 0], body[RIGHT_HIP, 0] = 0.1, -0.1
+    body[LEFT_SHOULDER, 0], body[RIGHT_SHOULDER, 0] = 0.18, -0.18
+    return body
+
+
+def character(origin, yaw: float, frames: int, drift=(0.0, 0.0, 0.0), sway: float = 0.0) -> np.ndarray:
+    """World features ``[frames, 262]`` of the body at ``origin`` facing ``yaw``, drifting and
+    swaying sideways (so accelerations are not all zero)."""
+    t = np.arange(frames + 1, dtype=np.float32)
+    body = np.asarray(rep.rotate_y(jnp.asarray(_body()), jnp.float32(yaw)))
+    offsets = t[:, None] * np.asarray(drift, np.float32)[None] + np.outer(sway * np.sin(0.7 * t), [1.0, 0.0, 0.0])
+    positions = body[None] + (np.asarray(origin, np.float32) + offsets)[:, None, :]
+    return np.asarray(rep.motion_to_features(jnp.asarray(positions, jnp.float32), None))
+
+
+def canonical_pair(frames: int, speed: float = 0.01, sway: float = 0.0, turn: float = 0.5) -> np.ndarray:
+    """A canonical two-person window ``[2, frames, 262]``: A at the origin facing +Z, B 0.8 m in
+    front facing A, turned ``turn`` radians away (exactly face to face, the summed facing the
+    unit frame takes its heading from vanishes and that heading is float noise)."""
+    a = character([0.0, 0.0, 0.0], 0.0, frames, drift=(0.0, 0.0, speed), sway=sway)
+    b = character([0.0, 0.0, 0.8], np.pi - turn, frames, drift=(speed, 0.0, 0.0), sway=sway)
+    return np.stack([a, b])
+
+
+def random_params(config: DenoiserConfig, seed: int = 0):
+    """Random (nowhere zero) denoiser parameters with the shapes ``InteractionDenoiser.init``
+    gives, without compiling the init."""
+    shapes = jax.eval_shape(lambda: InteractionDenoiser(config).init(
+        jax.random.PRNGKey(0), jnp.zeros((1, 2, W, config.feature_dim)), jnp.zeros((1,), jnp.int32),
+        jnp.zeros((1,), jnp.int32), deterministic=True))
+    rng = np.random.default_rng(seed)
+    return jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0.0, 0.1, s.shape), jnp.float32), shapes)
+
+
+_MODULE = InteractionDenoiser(TINY)
+
+
+def tiny_apply(params, x, t, c):
+    return _MODULE.apply(params, x, t, c, deterministic=True)
+
+
+# --------------------------------------------------------------------------- shared compiled pieces
+
+
+@pytest.fixture(scope="module")
+def denoiser_params():
+    return random_params(TINY)
+
+
+@pytest.fixture(scope="module")
+def env_setup(denoiser_params):
+    net = S.make_net(denoiser_params, STATS01, motion_type=0, null_type=TINY.null_motion_type)
+    env = E.InteractionEnv(tiny_apply, CFG)
+    bank = jnp.asarray(np.stack([canonical_pair(W), canonical_pair(W, speed=0.03, sway=0.02)]))
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2), pair_distance=jnp.float32(2.0),
+                         episode_clips=2, novelty_window=3)
+    return env, params, jax.jit(env.reset), jax.jit(env.step)
+
+
+def _facing_sum(state: E.EnvState) -> float:
+    """|sum of the characters' facing directions| at the last frame: what the unit frame's
+    heading is taken from."""
+    facing = rep.facing_direction(rep.features_to_positions(state.window[:, -1]))
+    return float(jnp.linalg.norm(facing.sum(axis=0)))
+
+
+@pytest.fixture(scope="module")
+def real_states(env_setup):
+    """A reset state and the state after a one-pair re-grouping (partners and singles, and two
+    entries in the novelty window), with their observations."""
+    env, params, reset, step = env_setup
+    for seed in range(2, 20):  # a placement whose unit frame is well conditioned (see canonical_pair)
+        obs0, state0 = reset(jax.random.PRNGKey(seed), params)
+        if _facing_sum(state0) > 0.3:
+            break
+    obs1, state1, *_ = step(jax.random.PRNGKey(3), state0, jnp.int32(5), params)
+    assert int(state1.action) == 5 and np.asarray(state1.recent).tolist() == [5, 0, -1]
+    return [(obs0, state0), (obs1, state1)]
+
+
+PLANNER = N.PlannerConfig(hidden=16, layers=2)
+
+
+def synthetic_observation(seed: int) -> E.Observation:
+    rng = np.random.default_rng(seed)
+    action = int(rng.integers(G.NUM_ACTIONS))
+    p = G.PARTNER[action]
+    partner = (p[:, None] == np.arange(4)[None]).astype(np.float32)
+    return E.Observation(jnp.asarray(rng.normal(0.0, 1.0, (4, E.CHARACTER_FEATURES)), jnp.float32),
+                         jnp.asarray(partner), jnp.asarray(rng.integers(0, 3, G.NUM_ACTIONS), jnp.float32),
+                         jnp.float32(rng.uniform()))
+
+
+@pytest.fixture(scope="module")
+def planner_setup():
+    """A planner with random parameters everywhere (its own init scales the block scores by
+    0.01 and the novelty weight by 0, which would make every logit nearly equal) and one
+    compiled ``(obs) -> logits, probs, value`` for the original and all 24 relabellings."""
+    network = N.Planner(PLANNER)
+    shapes = jax.eval_shape(network.init, KEY, synthetic_observation(0))
+    rng = np.random.default_rng(1)
+    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0.0, 0.5, s.shape), jnp.float32), shapes)
+
+    def heads(obs):
+        pi, value = network.apply(params, obs)
+        return pi.logits, pi.probs, value
+
+    @jax.jit
+    def original_and_permuted(obs):
+        permuted = jax.vmap(lambda perm, index: heads(N.permute_observation(obs, perm, index)))(
+            jnp.asarray(G.PERMUTATIONS), jnp.arange(len(G.PERMUTATIONS)))
+        return heads(obs), permuted
+
+    return network, params, original_and_permuted
+
+
+# =========================================================================== permutation equivariance
+
+
+def test_policy_is_permutation_equivariant(planner_setup, real_states):
+    """Direction convention: ``permute_observation(obs, perm, p)`` relabels old character ``c``
+    as new character ``perm[c]``, and ``PERMUTED_ACTION[p, a]`` is the re-grouping that action
+    ``a`` becomes under that relabelling. So the new policy must give action
+    ``PERMUTED_ACTION[p, a]`` what the old one gave ``a``: ``new[PERMUTED_ACTION[p]] == old``.
+    The value is invariant."""
+    _, _, original_and_permuted = planner_setup
+    observations = [obs for obs, _ in real_states] + [synthetic_observation(s) for s in (1, 2, 3)]
+    wrong_direction_fails = False
+    for obs in observations:
+        (logits, probs, value), (p_logits, p_probs, p_value) = original_and_permuted(obs)
+        assert_finite((logits, probs, value, p_logits, p_probs, p_value))
+        assert p_logits.shape == (24, G.NUM_ACTIONS) and p_value.shape == (24,)
+        assert np.ptp(np.asarray(probs)) > 1e-3, "all actions equally likely: the test would be vacuous"
+        pa = G.PERMUTED_ACTION
+        np.testing.assert_allclose(np.take_along_axis(np.asarray(p_logits), pa, axis=1),
+                                   np.broadcast_to(logits, (24, G.NUM_ACTIONS)), rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(np.take_along_axis(np.asarray(p_probs), pa, axis=1),
+                                   np.broadcast_to(probs, (24, G.NUM_ACTIONS)), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(p_value, np.full(24, float(value)), rtol=1e-4, atol=1e-4)
+        # The opposite reading (new == old[PERMUTED_ACTION[p]]) differs for permutations whose
+        # action map is not an involution, so the check above pins the direction.
+        wrong = np.asarray(logits)[pa]
+        wrong_direction_fails |= not np.allclose(p_logits, wrong, rtol=1e-4, atol=1e-4)
+    assert wrong_direction_fails
+
+
+def _permute_state(state: E.EnvState, perm: jax.Array, index: jax.Array) -> E.EnvState:
+    """The environment state with old character ``c`` relabelled ``perm[c]``."""
+    inv = jnp.argsort(perm)
+    mapped = jnp.asarray(G.PERMUTED_ACTION)[index]
+    recent = jnp.where(state.recent >= 0, mapped[jnp.maximum(state.recent, 0)], -1)
+    return E.EnvState(state.window[inv], mapped[state.action], recent, state.t, state.episode_return)
+
+
+def test_permute_observation_agrees_with_the_environment(real_states, env_setup):
+    _, params, _, _ = env_setup
+
+    @jax.jit
+    def both(state):
+        perms, indices = jnp.asarray(G.PERMUTATIONS), jnp.arange(len(G.PERMUTATIONS))
+        observed = jax.vmap(lambda p, i: E.observe(_permute_state(state, p, i), params.episode_clips))(perms, indices)
+        obs = E.observe(state, params.episode_clips)
+        permuted = jax.vmap(lambda p, i: N.permute_observation(obs, p, i))(perms, indices)
+        return observed, permuted
+
+    for obs, state in real_states:
+        # Well-conditioned unit frames only (see canonical_pair): |sum of facings| well above 0.
+        assert _facing_sum(state) > 0.3
+        observed, permuted = both(state)
+        assert_finite((observed, permuted))
+        assert_trees_close(observed, permuted, rtol=1e-4, atol=1e-4)
+        # Not vacuous: relabelling moves the characters' rows (here for all but the identity).
+        moved = np.abs(np.asarray(permuted.characters) - np.asarray(obs.characters)[None]).max(axis=(1, 2))
+        assert (moved > 1e-3).sum() == 23
+    # The one-pair state's partner matrix and novelty counts are mapped too.
+    _, state1 = real_states[1]
+    observed, _ = both(state1)
+    for p, perm in enumerate(G.PERMUTATIONS):
+        a, b = (perm[c] for c in (G.PARTITIONS[5][0]))
+        assert observed.partner[p, a, b] == 1.0 and float(observed.partner[p].sum()) == 2.0
+        assert float(observed.recent[p, G.PERMUTED_ACTION[p, 5]]) == 1.0
+        assert float(observed.recent[p, G.PERMUTED_ACTION[p, 0]]) == 1.0
+
+
+# =========================================================================== GAE
+
+
+@variants
+def test_gae_hand_computed(variant):
+    """Two environments, three steps; environment 0's episode ends with step 1."""
+    gamma, lam = 0.9, 0.8
+    values = jnp.array([[1.0, 0.5], [2.0, -1.0], [0.5, 1.0]])
+    rewards = jnp.array([[1.0, 0.0], [0.0, 1.0], [2.0, -1.0]])
+    dones = jnp.array([[False, False], [True, False], [False, False]])
+    last_value = jnp.array([3.0, 2.0])
+    adv, ret = variant(lambda v, r, d, lv: ppo.gae(v, r, d, lv, gamma, lam))(values, rewards, dones, last_value)
+    assert adv.shape == ret.shape == (3, 2)
+    # Environment 0: step 2 bootstraps from last_value; step 1 ended the episode (no bootstrap,
+    # and nothing of step 2 flows back); step 0 bootstraps from step 1's value.
+    a2 = 2.0 + 0.9 * 3.0 - 0.5  # 4.2
+    a1 = 0.0 - 2.0  # -2
+    a0 = (1.0 + 0.9 * 2.0 - 1.0) + 0.9 * 0.8 * a1  # 1.8 - 1.44 = 0.36
+    # Environment 1: no episode end.
+    b2 = -1.0 + 0.9 * 2.0 - 1.0  # -0.2
+    b1 = (1.0 + 0.9 * 1.0 - (-1.0)) + 0.9 * 0.8 * b2  # 2.9 - 0.144 = 2.756
+    b0 = (0.0 + 0.9 * -1.0 - 0.5) + 0.9 * 0.8 * b1  # -1.4 + 1.98432 = 0.58432
+    expected = np.array([[a0, b0], [a1, b1], [a2, b2]])
+    np.testing.assert_allclose(adv, expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(expected[:, 0], [0.36, -2.0, 4.2], atol=1e-9)
+    np.testing.assert_allclose(ret, expected + np.asarray(values), rtol=1e-5, atol=1e-6)
+
+
+# =========================================================================== PPO loss pieces
+
+
+def table_policy(params, index):
+    """A policy whose logits and value for sample ``index`` are rows of a table, so that the
+    loss's gradient per sample can be read off directly."""
+    return distrax.Categorical(logits=params["logits"][index]), params["value"][index]
+
+
+def table_batch(params, actions, ratio, old_value):
+    """A batch whose old log-probabilities make ``new / old == ratio`` per sample."""
+    n = len(actions)
+    log_prob = jax.nn.log_softmax(params["logits"])[jnp.arange(n), actions] - jnp.log(jnp.asarray(ratio))
+    return ppo.Transition(done=jnp.zeros(n, bool), action=jnp.asarray(actions), value=jnp.asarray(old_value),
+                          reward=jnp.zeros(n), log_prob=log_prob, obs=jnp.arange(n), info={})
+
+
+def loss_and_grad(config):
+    return jax.jit(jax.value_and_grad(lambda p, b, a, t: ppo.ppo_loss(p, table_policy, b, a, t, config),
+                                      has_aux=True))
+
+
+def test_ppo_loss_with_identical_params_is_the_plain_policy_gradient(planner_setup):
+    network, params, _ = planner_setup
+    obs = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[synthetic_observation(s) for s in range(6)])
+    actions = jnp.array([0, 3, 9, 1, 5, 2])
+    advantages = jnp.array([1.0, -2.0, 0.5, 3.0, -1.0, 0.0])
+    offsets = jnp.array([0.1, -0.05, 0.15, 0.0, 0.1, -0.1])  # targets within clip_eps of the old value
+    config = PPO
+    only_actor = dataclasses.replace(config, vf_coef=0.0, ent_coef=0.0)
+
+    @jax.jit
+    def pieces(params):
+        pi, value = jax.vmap(lambda o: network.apply(params, o))(obs)
+        # Old log-probabilities and values from the same parameters: the ratio is 1.
+        batch = ppo.Transition(jnp.zeros(6, bool), actions, value, jnp.zeros(6), pi.log_prob(actions), obs, {})
+        targets = value + offsets
+        loss = lambda p, c: ppo.ppo_loss(p, network.apply, batch, advantages, targets, c)  # noqa: E731
+        total, aux = loss(params, config)
+        g_actor = jax.grad(lambda p: loss(p, only_actor)[0])(params)
+        # The policy gradient -mean(adv_n * grad log pi) (at ratio 1, d ratio = d log pi).
+        adv_n = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        g_plain = jax.grad(lambda p: -jnp.mean(adv_n * jax.vmap(
+            lambda o, a: network.apply(p, o)[0].log_prob(a))(obs, actions)))(params)
+        return total, aux, value, targets, pi.entropy(), g_actor, g_plain
+
+    total, (value_loss, actor, entropy), value, targets, entropies, g_actor, g_plain = pieces(params)
+    # Ratio 1 everywhere: the clipped surrogate is -mean(normalised advantages) = 0.
+    assert abs(float(actor)) < 1e-6
+    np.testing.assert_allclose(value_loss, 0.5 * np.mean((np.asarray(value) - np.asarray(targets)) ** 2), rtol=1e-5)
+    np.testing.assert_allclose(entropy, np.mean(np.asarray(entropies)), rtol=1e-5)
+    np.testing.assert_allclose(total, actor + config.vf_coef * value_loss - config.ent_coef * entropy, rtol=1e-5,
+                               atol=1e-7)
+    assert_trees_close(g_actor, g_plain, rtol=1e-4, atol=1e-6)
+    assert max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_plain)) > 1e-4
+
+
+def test_ppo_loss_clips_the_ratio():
+    rng = np.random.default_rng(0)
+    params = {"logits": jnp.asarray(rng.normal(size=(5, G.NUM_ACTIONS)), jnp.float32), "value": jnp.zeros(5)}
+    actions = jnp.array([1, 4, 7, 0, 9])
+    eps = PPO.clip_eps
+    ratio = np.array([1.5, 1.0, 1.5, 0.7, 0.7])
+    advantages = jnp.array([2.0, -1.0, -3.0, 2.0, -1.0])  # normalised signs: + - - + -
+    a = np.asarray(advantages)
+    adv_n = (a - a.mean()) / (a.std() + 1e-8)
+    assert (np.sign(adv_n) == [1, -1, -1, 1, -1]).all()
+    batch = table_batch(params, actions, ratio, old_value=jnp.zeros(5))
+    config = dataclasses.replace(PPO, ent_coef=0.0)
+    (_, (_, actor, _)), grads = loss_and_grad(config)(params, batch, advantages, jnp.zeros(5))
+    # Sample 0: ratio > 1 + eps with a positive advantage -> (1 + eps) A, a constant.
+    # Sample 2: ratio > 1 + eps, negative advantage -> the unclipped ratio A is the minimum.
+    # Sample 3: ratio < 1 - eps, positive advantage -> unclipped. Sample 4: ratio < 1 - eps,
+    # negative advantage -> (1 - eps) A, a constant.
+    used = np.array([1 + eps, 1.0, 1.5, 0.7, 1 - eps])
+    np.testing.assert_allclose(actor, -np.mean(used * adv_n), rtol=1e-5)
+    row_grad = np.abs(np.asarray(grads["logits"])).max(axis=1)
+    assert row_grad[0] == 0.0 and row_grad[4] == 0.0, row_grad
+    assert (row_grad[[1, 2, 3]] > 1e-3).all(), row_grad
+
+
+def test_ppo_loss_clips_the_value():
+    params = {"logits": jnp.zeros((3, G.NUM_ACTIONS)), "value": jnp.array([1.0, 1.0, 0.1])}
+    batch = table_batch(params, jnp.array([0, 1, 2]), np.ones(3), old_value=jnp.zeros(3))
+    targets = jnp.array([1.0, 0.0, 1.0])
+    config = PPO  # clip_eps 0.2
+    (_, (value_loss, _, _)), grads = loss_and_grad(config)(params, batch, jnp.array([1.0, 0.0, -1.0]), targets)
+    # 0: moved 1.0 from its old value 0 -> clipped to 0.2; max(0, (0.2 - 1)^2) = 0.64, flat in v.
+    # 1: the same move away from its target: max((1 - 0)^2, (0.2 - 0)^2) = 1.0, unclipped.
+    # 2: within the clip range: (0.1 - 1)^2 = 0.81.
+    np.testing.assert_allclose(value_loss, 0.5 * (0.64 + 1.0 + 0.81) / 3, rtol=1e-5)
+    # d/dv of vf_coef * 0.5 * mean(...): 0 for the clipped sample, (v - target) * vf / 3 otherwise.
+    np.testing.assert_allclose(grads["value"], [0.0, config.vf_coef * 1.0 / 3, config.vf_coef * -0.9 / 3],
+                               rtol=1e-5, atol=1e-7)
+
+
+def test_ppo_loss_entropy_of_uniform_logits():
+    params = {"logits": jnp.zeros((4, G.NUM_ACTIONS)), "value": jnp.zeros(4)}
+    batch = table_batch(params, jnp.array([0, 3, 6, 9]), np.ones(4), old_value=jnp.zeros(4))
+    (total, (value_loss, actor, entropy)), _ = loss_and_grad(PPO)(params, batch, jnp.array([1.0, -1.0, 2.0, 0.0]),
+                                                                  jnp.zeros(4))
+    np.testing.assert_allclose(entropy, np.log(10.0), rtol=1e-6)
+    np.testing.assert_allclose(total, actor + PPO.vf_coef * value_loss - PPO.ent_coef * np.log(10.0), rtol=1e-5,
+                               atol=1e-7)
+    rng = np.random.default_rng(0)
+    peaked = {"logits": jnp.asarray(5.0 * rng.normal(size=(4, G.NUM_ACTIONS)), jnp.float32), "value": jnp.zeros(4)}
+    (_, (_, _, lower)), _ = loss_and_grad(PPO)(peaked, table_batch(peaked, jnp.array([0, 3, 6, 9]), np.ones(4),
+                                                                   jnp.zeros(4)), jnp.ones(4), jnp.zeros(4))
+    assert float(lower) < np.log(10.0) - 0.5
+
+
+# =========================================================================== train end to end
+
+
+@pytest.fixture(scope="module")
+def trainer(env_setup):
+    env, params, _, _ = env_setup
+    t = ppo.make_train(PPO, env, params)
+    return t, jax.jit(t.init), jax.jit(t.train_chunk, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def trained(trainer):
+    t, _, _ = trainer
+    return jax.jit(t.train)(KEY)
+
+
+def test_train_compiles_runs_and_changes_the_planner(trainer, trained):
+    _, init, _ = trainer
+    runner, metrics = trained
+    assert_finite((runner, metrics))
+    for name, m in metrics.items():
+        assert np.shape(m) == (PPO.num_updates,), name
+    np.testing.assert_array_equal(metrics["update"], [1, 2])
+    assert int(runner.update) == 2 and int(runner.train_state.step) == 2  # 1 epoch x 1 minibatch each
+    # episode_clips = 2 and 2 steps per update: each environment ends one episode per update.
+    np.testing.assert_array_equal(metrics["episodes"], [PPO.num_envs] * 2)
+    assert (np.asarray(metrics["entropy"]) <= np.log(10.0) + 1e-5).all()
+    assert (np.asarray(metrics["r_smooth"]) > 0.0).all() and (np.asarray(metrics["r_div"]) >= 0.0).all()
+    start = init(KEY)
+    change = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(runner.train_state.params),
+                                                            jax.tree_util.tree_leaves(start.train_state.params))]
+    assert max(change) > 1e-5, "the planner's parameters did not move"
+    assert runner.obs.characters.shape == (PPO.num_envs, 4, E.CHARACTER_FEATURES)
+
+
+def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained, tmp_path):
+    _, init, chunk = trainer
+    runner, metrics = trained
+    # A restored checkpoint holds plain arrays, without the weak type TrainState.create gives
+    # ``step``; starting from plain arrays too keeps every chunk call on one compiled program.
+    first, m1 = chunk(jax.device_get(init(KEY)), 1)
+    second, m2 = chunk(first, 1)
+    assert_trees_close(second, runner, rtol=1e-5, atol=1e-6)
+    assert_trees_close(jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), m1, m2), metrics,
+                       rtol=1e-5, atol=1e-6)
+    # Save after the first chunk, load into a fresh runner's structure, continue.
+    path = checkpoint.save(tmp_path / "runner.msgpack", first, {"rows": 1})
+    restored, meta = checkpoint.load(path, init(jax.random.PRNGKey(7)))
+    assert meta == {"rows": 1}
+    assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(first)
+    assert_trees_equal(restored, first)
+    for a, b in zip(jax.tree_util.tree_leaves(restored), jax.tree_util.tree_leaves(first)):
+        assert np.asarray(a).dtype == np.asarray(b).dtype
+    resumed, m_resumed = chunk(restored, 1)
+    assert_trees_equal(resumed, second)
+    assert_trees_equal(m_resumed, m2)
+
+
+# =========================================================================== experiments.ppo
+
+
+MAIN_FLAGS = ["--num-envs", "2", "--num-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
+              "--eval-episodes", "4", "--ddim-steps", "1", "--bank-size", "4", "--episode-clips", "2",
+              "--chunk", "1", "--hidden", "16"]
+
+
+def _run_main(argv: list[str]) -> tuple[dict, str]:
+    from experiments import ppo as main_ppo
+
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        result = main_ppo.main(argv)
+    return result, stdout.getvalue()
+
+
+def _read_curve(path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory, denoiser_params):
+    """``experiments.ppo`` with two updates on a tiny model file; what it wrote, snapshotted
+    before any test resumes the run."""
+    tmp = tmp_path_factory.mktemp("ppo")
+    rng = np.random.default_rng(0)
+    frames = 40
+    windows = []
+    for k in range(6):  # varied placement, speed and sway: per-feature std away from its floor
+        pair = canonical_pair(frames, speed=0.01 * k, sway=0.01 * k)
+        frame = rep.CanonicalFrame(jnp.float32(rng.uniform(-np.pi, np.pi)),
+                                   jnp.asarray([rng.uniform(-2, 2), 0.0, rng.uniform(-2, 2)], jnp.float32))
+        windows.append(np.asarray(rep.features_to_world(jnp.asarray(pair), frame)))
+    stats = rep.compute_norm_stats(np.stack(windows))
+    model = pretrained.make_model(TINY, denoiser_params, stats, ("salsa",))
+    model_path = pretrained.save_model_file(tmp / "tiny.msgpack", model)
+    out = tmp / "run"
+    argv = MAIN_FLAGS + ["--model", str(model_path), "--out", str(out)]
+    result, stdout = _run_main(argv + ["--num-updates", "2"])
+    shutil.copy(out / "planner.msgpack", tmp / "planner_2.msgpack")
+    return {
+        "argv": argv, "out": out, "result": result, "stdout": stdout, "model_path": model_path,
+        "planner": tmp / "planner_2.msgpack", "curve": _read_curve(out / "learning_curve.csv"),
+        "checkpoint_meta": checkpoint.load(out / "checkpoint.msgpack")[1],
+    }
+
+
+def test_ppo_main_outputs(ppo_run):
+    result, stdout = ppo_run["result"], ppo_run["stdout"]
+    assert json.loads(stdout.strip().splitlines()[-1]) == result, "the JSON line comes last"
+    for name in ("learned", "random", "keep_partners"):
+        assert np.isfinite(result[f"{name}_return"]), name
+        assert np.isfinite(result[f"{name}_return_stderr"]) and result[f"{name}_return_stderr"] >= 0.0, name
+    for name in ("train_seconds", "compile_seconds"):
+        assert np.isfinite(result[name]) and result[name] >= 0.0, name
+    assert result["eval_episodes"] == 4
+    out = ppo_run["out"]
+    raw, meta = checkpoint.load(ppo_run["planner"])
+    assert meta["kind"] == "planner" and meta["planner"] == {"hidden": 16, "layers": ppo.PPOConfig().layers}
+    assert meta["episode_clips"] == 2 and "params" in raw
+    network, params, _ = load_planner(ppo_run["planner"])
+    assert network.config.hidden == 16 and jax.tree_util.tree_leaves(params)
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = ppo_run["curve"]
+    assert [int(float(r["update"])) for r in rows] == [1, 2]
+    assert [int(r["env_steps"]) for r in rows] == [4, 8]
+    assert all(np.isfinite(float(r["mean_reward"])) for r in rows)
+    ckpt_meta = ppo_run["checkpoint_meta"]
+    assert len(ckpt_meta["rows"]) == 2 and ckpt_meta["config"]["num_updates"] == 2
+
+
+def test_ppo_main_resumes_with_more_updates(ppo_run):
+    """Running the same command with ``--num-updates 3`` continues the run from update 2."""
+    result, stdout = _run_main(ppo_run["argv"] + ["--num-updates", "3"])
+    assert "resuming" in stdout and "update 2" in stdout
+    rows = _read_curve(ppo_run["out"] / "learning_curve.csv")
+    assert [int(float(r["update"])) for r in rows] == [1, 2, 3]
+    assert rows[:2] == ppo_run["curve"], "the first two updates were not kept"
+    assert result["env_steps"] == 12
+    assert len(checkpoint.load(ppo_run["out"] / "checkpoint.msgpack")[1]["rows"]) == 3
+
+
+def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
+    policy = load_policy(ppo_run["planner"])
+    network, params, meta = load_planner(ppo_run["planner"])
+    model = pretrained.load_model(ppo_run["model_path"])
+    apply, net = S.net_from_model(model)
+    config = dataclasses.replace(CFG, sampler=SamplerConfig(num_steps=1))
+    scene, _ = SC.start_scene(apply, net, jax.random.PRNGKey(1), 8, config)
+    assert scene.units.shape == (2, 4)
+    scene2, clips = jax.jit(lambda n, k, s: SC.rollout(apply, n, k, s, 2, policy, config))(
+        net, jax.random.PRNGKey(2), scene)
+    assert_finite((scene2, clips))
+    assert clips.actions.shape == (2, 2) and clips.positions.shape == (2, 8, NEW, NUM_JOINTS, 3)
+    assert ((np.asarray(clips.actions) >= 0) & (np.asarray(clips.actions) < G.NUM_ACTIONS)).all()
+    # The greedy policy is the planner's most likely re-grouping of each unit's observation.
+    logits = jax.jit(lambda s: jax.vmap(lambda o: network.apply(params, o)[0].logits)(
+        scene_observations(s, meta["episode_clips"])))(scene)
+    np.testing.assert_array_equal(clips.actions[0], np.argmax(np.asarray(logits), axis=1))
+    np.testing.assert_array_equal(clips.partner[0], SC.apply_actions(scene.partner, scene.units, clips.actions[0]))
+    np.testing.assert_array_equal(scene2.recent[:, :2], np.asarray(clips.actions)[::-1].T)

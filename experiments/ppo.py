@@ -32,6 +32,8 @@ from mcia.interaction.space import SpaceConfig, net_from_model
 from mcia.planner import ppo
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any training seed
+# What a resumed run may change: how long it trains, its evaluation, where it lives.
+RESUMABLE_FIELDS = ("num_updates", "eval_episodes", "out")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +44,7 @@ class MainConfig:
     # PPO
     num_envs: int = 8
     num_steps: int = 6
-    num_updates: int = 32
+    num_updates: int = 24
     update_epochs: int = 4
     num_minibatches: int = 2
     lr: float = 1e-3
@@ -132,7 +134,8 @@ def main(argv: list[str] | None = None) -> dict:
     rows: list[dict] = []
     if ckpt.exists():
         runner, meta = checkpoint.load(ckpt, runner)
-        if meta.get("config") != dataclasses.asdict(config):
+        same_run = lambda c: {k: v for k, v in c.items() if k not in RESUMABLE_FIELDS}  # noqa: E731
+        if same_run(meta.get("config", {})) != same_run(dataclasses.asdict(config)):
             raise ValueError(f"{ckpt}: checkpoint of another configuration; use another --out")
         rows = meta["rows"]
         print(f"resuming from {ckpt} at update {int(runner.update)}")

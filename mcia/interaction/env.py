@@ -201,7 +201,7 @@ def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Arr
     re-grouping less, which is the comparison the planner has to make.
     """
     keys = jax.random.split(key, episodes)
-    _, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+    _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     _, _, _, _, info = step(keys, state, state.action, params)
     return float(jnp.median(info["seam_jerk"]))

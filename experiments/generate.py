@@ -1,6 +1,6 @@
 """Generate a multi-character dance scene with the coordinatable interaction space.
 
-    python -m experiments.generate --characters N --clips T --seed S [--planner random|keep|PATH] --out DIR
+    python -m experiments.generate --characters N --clips T --seed S [--planner learned|random|keep|PATH] --out DIR
 
 Writes ``scene.npz`` (world joint positions ``[N, frames, 22, 3]`` of the real characters and
 the partner table of every clip), one BVH per character, an animation with each current pair in
@@ -36,7 +36,7 @@ class GenerateConfig:
     characters: int = 8
     clips: int = 6
     seed: int = 0
-    planner: str = "random"  # random, keep (partners never change), or a planner checkpoint
+    planner: str = "learned"  # learned (the built-in planner), random, keep (partners never change), or a path
     matchings_only: bool = False  # random planner: only the three perfect matchings
     model: str = str(pretrained.DEFAULT_MODEL_PATH)
     out: str = "out/generate"
@@ -63,9 +63,11 @@ def make_policy(config: GenerateConfig):
         return lambda k, s: SC.random_policy(k, s, config.matchings_only)
     if config.planner == "keep":
         return SC.keep_policy
-    path = Path(config.planner)
+    from mcia.planner import DEFAULT_PLANNER_PATH
+
+    path = DEFAULT_PLANNER_PATH if config.planner == "learned" else Path(config.planner)
     if not path.is_file():
-        raise ValueError(f"--planner {config.planner!r}: not 'random', 'keep' or a planner checkpoint file")
+        raise ValueError(f"--planner {config.planner!r}: not 'learned', 'random', 'keep' or a planner checkpoint file")
     from mcia import checkpoint
 
     _, meta = checkpoint.load(path)

@@ -192,26 +192,16 @@ def _write_log(path: Path, rows: list[dict]) -> None:
 
 
 def _plot_log(rows: list[dict], path: Path) -> None:
-    import matplotlib
+    """Train and validation loss against the step (log scale)."""
+    from mcia import viz
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def column(name):
+        return [float(r[name]) if r[name] not in ("", None) else float("nan") for r in rows]
 
-    steps = np.array([int(r["step"]) for r in rows])
-    loss = np.array([float(r["loss"]) for r in rows])
-    val = [(int(r["step"]), float(r["val_loss"])) for r in rows if r["val_loss"] not in ("", None)]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(steps, loss, label="train loss", lw=1)
-    if val:
-        ax.plot(*zip(*val), "o-", label="validation loss (held-out pairs)")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("loss")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    table = {"step": column("step"), "train loss": column("loss"),
+             "validation loss (held-out pairs)": column("val_loss")}
+    viz.plot_curves(table, path, "step", ["train loss", "validation loss (held-out pairs)"], logy=True,
+                    ylabel="loss")
 
 
 def _finite(tree) -> bool:

@@ -45,6 +45,7 @@ from mcia.data.skeleton import (
     PELVIS,
     RIGHT_HIP,
     RIGHT_SHOULDER,
+    SMPL_PARENTS,
 )
 
 FEATURE_DIM = 262
@@ -106,6 +107,13 @@ def rotate_y(points: jax.Array, yaw: jax.Array) -> jax.Array:
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     x, y, z = points[..., 0], points[..., 1], points[..., 2]
     return jnp.stack([c * x + s * z, y, -s * x + c * z], axis=-1)
+
+
+def bone_lengths(positions: jax.Array) -> jax.Array:
+    """``[..., 22, 3] -> [..., 21]`` metres; bone ``b`` joins joint ``b + 1`` to its SMPL parent."""
+    _check_trailing(jnp.asarray(positions), (NUM_JOINTS, 3), "bone_lengths: positions")
+    child = np.arange(1, NUM_JOINTS)
+    return jnp.linalg.norm(positions[..., child, :] - positions[..., SMPL_PARENTS[child], :], axis=-1)
 
 
 # --------------------------------------------------------------------------- canonical frame

@@ -46,11 +46,6 @@ _CHILD = jnp.array([c for c, _ in BONES])
 _PARENT = jnp.array([p for _, p in BONES])
 
 
-def bone_lengths(positions: jax.Array) -> jax.Array:
-    """[..., 22, 3] -> [..., 21] metres."""
-    return jnp.linalg.norm(positions[..., _CHILD, :] - positions[..., _PARENT, :], axis=-1)
-
-
 def cross_distance_map(positions: jax.Array) -> jax.Array:
     """Joint-to-joint distances between the two persons. [..., 2, F, 22, 3] -> [..., F, 22, 22]."""
     a = positions[..., 0, :, :, None, :]
@@ -106,7 +101,7 @@ def diffusion_loss(
     velocity = _masked_mean(jnp.sum((vel_p - vel_t) ** 2, axis=-1), vel_w)
 
     bone_w = g_frames[..., None] * pos_valid[..., _CHILD] * pos_valid[..., _PARENT]
-    bone = _masked_mean((bone_lengths(pos_p) - bone_lengths(pos_t)) ** 2, bone_w)
+    bone = _masked_mean((rep.bone_lengths(pos_p) - rep.bone_lengths(pos_t)) ** 2, bone_w)
 
     # Foot skating: predicted foot velocity where the true window says the foot is planted.
     contact = rep.denormalize(target, stats)[..., rep.CONTACTS][:, :, :-1] > 0.5  # [B, 2, F-1, 4]

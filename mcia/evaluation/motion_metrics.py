@@ -26,12 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcia.data.skeleton import BONES, FOOT_HEIGHT_THRESHOLDS, FOOT_JOINTS, NUM_JOINTS, PELVIS
+from mcia.data.skeleton import FOOT_HEIGHT_THRESHOLDS, FOOT_JOINTS, NUM_JOINTS, PELVIS
+from mcia.representation import bone_lengths  # re-exported: metrics and losses share one definition
 
 PENETRATION_THRESHOLD_M = 0.2
 
-_CHILD = np.array([c for c, _ in BONES], np.int32)
-_PARENT = np.array([p for _, p in BONES], np.int32)
 _GROUND = np.array([0, 2])  # x, z
 
 
@@ -96,14 +95,6 @@ def foot_skating(positions: jax.Array) -> jax.Array:
 
 
 # ----------------------------------------------------------------------------- skeleton
-
-
-def bone_lengths(positions: jax.Array) -> jax.Array:
-    """``[..., 22, 3] -> [..., 21]`` metres, bone ``b`` joining joint ``b + 1`` to its parent."""
-    positions = jnp.asarray(positions)
-    if positions.ndim < 2 or positions.shape[-2:] != (NUM_JOINTS, 3):
-        raise ValueError(f"bone_lengths: positions must be [..., {NUM_JOINTS}, 3], got {positions.shape}")
-    return jnp.linalg.norm(positions[..., _CHILD, :] - positions[..., _PARENT, :], axis=-1)
 
 
 def bone_length_error(positions: jax.Array, reference_lengths: jax.Array) -> jax.Array:

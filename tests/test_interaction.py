@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from denoiser_helpers import random_denoiser_params
 from mcia import checkpoint
 from mcia import representation as rep
 from mcia.data.skeleton import LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
@@ -90,12 +91,7 @@ def world_hips(features) -> np.ndarray:
 
 
 def random_params(config: DenoiserConfig, seed: int = 0):
-    """Random (trained-like, nowhere zero) parameters of a denoiser, without compiling its init."""
-    shapes = jax.eval_shape(lambda: InteractionDenoiser(config).init(
-        jax.random.PRNGKey(0), jnp.zeros((1, 2, W, config.feature_dim)), jnp.zeros((1,), jnp.int32),
-        jnp.zeros((1,), jnp.int32), deterministic=True))
-    rng = np.random.default_rng(seed)
-    return jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0.0, 0.1, s.shape), jnp.float32), shapes)
+    return random_denoiser_params(config, W, seed)
 
 
 _MODULE = InteractionDenoiser(TINY)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from denoiser_helpers import random_denoiser_params
 from mcia import checkpoint
 from mcia import representation as rep
 from mcia.data.skeleton import LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
@@ -117,13 +118,7 @@ def canonical_pair(frames: int, speed: float = 0.01, sway: float = 0.0, turn: fl
 
 
 def random_params(config: DenoiserConfig, seed: int = 0):
-    """Random (nowhere zero) denoiser parameters with the shapes ``InteractionDenoiser.init``
-    gives, without compiling the init."""
-    shapes = jax.eval_shape(lambda: InteractionDenoiser(config).init(
-        jax.random.PRNGKey(0), jnp.zeros((1, 2, W, config.feature_dim)), jnp.zeros((1,), jnp.int32),
-        jnp.zeros((1,), jnp.int32), deterministic=True))
-    rng = np.random.default_rng(seed)
-    return jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0.0, 0.1, s.shape), jnp.float32), shapes)
+    return random_denoiser_params(config, W, seed)
 
 
 _MODULE = InteractionDenoiser(TINY)

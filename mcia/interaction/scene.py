@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia import representation as rep
+from mcia import sharding
 from mcia.interaction import groups as G
 from mcia.interaction.space import SpaceConfig, Targets, hips_xz, unit_clip
 
@@ -123,10 +124,13 @@ def external_targets(window: jax.Array, real: jax.Array, units: jax.Array, confi
 
 
 def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, config: SpaceConfig,
-               frames: rep.CanonicalFrame | None = None) -> tuple[Scene, jax.Array]:
+               frames: rep.CanonicalFrame | None = None, mesh=None) -> tuple[Scene, jax.Array]:
     """The next clip of every unit (``vmap`` over units) under ``actions [U]``.
 
     frames: optional per-unit, per-slot canonical frames ``[U, 4]`` (placing a first clip).
+    mesh: optional ``jax.sharding.Mesh`` (``mcia.sharding.make_mesh``) over which the units are
+    split (the per-unit inputs and windows); a unit count that is not a multiple of its device
+    count runs replicated instead (``sharding.constrain_batch``). Same result either way.
     -> (scene with the new windows and partners, new frames ``[C, w, 262]`` world features).
     """
     u = scene.units.shape[0]
@@ -136,18 +140,19 @@ def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, con
     external = external_targets(scene.window, scene.real * placed, scene.units, config)
     history = scene.window[:, -config.observed:][scene.units]  # [U, 4, H, 262]
     keys = jax.random.split(key, u)
+    per_unit = (keys, history, scene.real[scene.units], scene.observed[scene.units], actions, external.hips,
+                external.valid)
+    per_unit = sharding.constrain_batch(per_unit if frames is None else per_unit + (frames,), mesh)
 
     def one(k, hist, real, obs, action, ext_hips, ext_valid, frame):
         return unit_clip(apply, net, k, hist, real, action, Targets(ext_hips, ext_valid), config,
                          frames=frame, observe=obs).windows
 
     if frames is None:
-        windows = jax.vmap(lambda *a: one(*a, None))(
-            keys, history, scene.real[scene.units], scene.observed[scene.units], actions,
-            external.hips, external.valid)
+        windows = jax.vmap(lambda *a: one(*a, None))(*per_unit)
     else:
-        windows = jax.vmap(one)(keys, history, scene.real[scene.units], scene.observed[scene.units], actions,
-                                external.hips, external.valid, frames)
+        windows = jax.vmap(one)(*per_unit)
+    windows = sharding.constrain_batch(windows, mesh)  # [U, 4, W, 262]
     new_window = scene.window.at[scene.units.reshape(-1)].set(windows.reshape((-1,) + windows.shape[2:]))
     # Characters not real stay unobserved; real ones now have a history.
     partner = apply_actions(scene.partner, scene.units, actions)
@@ -274,11 +279,13 @@ class SceneClips(NamedTuple):
     actions: jax.Array  # [T, U]
 
 
-def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig) -> tuple[Scene, SceneClips]:
+def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
+            mesh=None) -> tuple[Scene, SceneClips]:
     """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
 
     policy: pure ``(key, scene) -> actions [U]``. A unit holding a character in its first clip
     keeps its grouping (newcomers dance their first clip with the partner they came with).
+    mesh: optional device mesh over which each clip's units are split (see :func:`scene_clip`).
     """
 
     def body(scene, k):
@@ -287,7 +294,7 @@ def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
         first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
         actions = jnp.where(first, current, chosen)
-        scene, new = scene_clip(apply, net, k_gen, scene, actions, config)
+        scene, new = scene_clip(apply, net, k_gen, scene, actions, config, mesh=mesh)
         return scene, SceneClips(rep.features_to_positions(new), scene.partner, actions)
 
     return jax.lax.scan(body, scene, jax.random.split(key, clips))

@@ -1,6 +1,6 @@
 """Train the transition planner with PPO on the interaction space (the main job).
 
-    python -m experiments.ppo [--out runs/ppo] [--num-updates 32] [--model PATH] ...
+    python -m experiments.ppo [--out runs/ppo] [--num-updates 32] [--model PATH] [--devices N] ...
 
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
 checkpoint after every chunk of updates (run the same command again to resume), the planner
@@ -8,6 +8,12 @@ checkpoint after every chunk of updates (run the same command again to resume), 
 ``learned_return``, ``random_return``, ``keep_partners_return`` (mean and ``*_stderr`` over
 ``eval_episodes`` episodes on seeds never used in training), ``train_seconds`` and
 ``compile_seconds``.
+
+The environments are split over ``--devices`` devices (0: all of ``jax.devices()``, every host's
+when ``jax.distributed`` was started from the environment, see ``mcia.sharding``); ``num_envs``
+must be a multiple of the device count. A run may resume on another device count. With several
+hosts, every host runs the same command with the same ``--out`` on a shared filesystem; process 0
+writes the files.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcia import checkpoint
+from mcia import checkpoint, sharding
 from mcia.cli import parse_config, run_main
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
@@ -32,8 +38,9 @@ from mcia.interaction.space import SpaceConfig, net_from_model
 from mcia.planner import ppo
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any training seed
-# What a resumed run may change: how long it trains, its evaluation, where it lives.
-RESUMABLE_FIELDS = ("num_updates", "eval_episodes", "out")
+# What a resumed run may change: how long it trains, its evaluation, where it lives, on how many
+# devices (sharding moves the values, it does not change them).
+RESUMABLE_FIELDS = ("num_updates", "eval_episodes", "out", "devices")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +71,8 @@ class MainConfig:
     matchings_only: bool = False
     # evaluation
     eval_episodes: int = 64
+    # devices the environments are split over (0: all available)
+    devices: int = 0
 
 
 def make_env(config: MainConfig, model):
@@ -122,12 +131,17 @@ def main(argv: list[str] | None = None) -> dict:
     config = parse_config(MainConfig, argv, description=__doc__)
     if config.num_updates < 1 or config.chunk < 1:
         raise ValueError("--num-updates and --chunk must be at least 1")
+    if config.devices < 0:
+        raise ValueError(f"--devices must be 0 (all available) or a device count, got {config.devices}")
+    sharding.maybe_initialize_distributed()  # before anything else touches the devices
+    mesh = sharding.make_mesh(config.devices or None)
+    sharding.check_divisible(config.num_envs, mesh, "--num-envs")
     model = pretrained.load_model(config.model)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     env, env_params = make_env(config, model)
     pc = ppo_config(config)
-    trainer = ppo.make_train(pc, env, env_params)
+    trainer = ppo.make_train(pc, env, env_params, mesh=mesh)
     init = jax.jit(trainer.init)
     runner = init(jax.random.PRNGKey(config.seed))
     ckpt = out / "checkpoint.msgpack"
@@ -138,6 +152,7 @@ def main(argv: list[str] | None = None) -> dict:
         if same_run(meta.get("config", {})) != same_run(dataclasses.asdict(config)):
             raise ValueError(f"{ckpt}: checkpoint of another configuration; use another --out")
         rows = meta["rows"]
+        runner = ppo.place_runner(runner, mesh)  # host arrays back onto the mesh
         print(f"resuming from {ckpt} at update {int(runner.update)}")
     chunk = jax.jit(trainer.train_chunk, static_argnums=1)
     done = int(runner.update)
@@ -159,8 +174,10 @@ def main(argv: list[str] | None = None) -> dict:
         bar.update(n)
         bar.set_postfix(reward=f"{rows[-1]['mean_reward']:.3f}", r_div=f"{rows[-1]['r_div']:.2f}",
                         r_smooth=f"{rows[-1]['r_smooth']:.3f}")
-        checkpoint.save(ckpt, runner, {"config": dataclasses.asdict(config), "rows": rows})
-        write_curve(rows, out)
+        host_runner = sharding.to_host(runner)  # every process takes part (a gather across hosts)
+        if sharding.is_main_process():  # one writer: --out is shared by all hosts
+            checkpoint.save(ckpt, host_runner, {"config": dataclasses.asdict(config), "rows": rows})
+            write_curve(rows, out)
     bar.close()
     # The first chunk compiles: its excess over the later chunks' per-update time is compilation.
     steady = float(np.median(chunk_seconds[1:])) if len(chunk_seconds) > 1 else 0.0
@@ -172,7 +189,9 @@ def main(argv: list[str] | None = None) -> dict:
                     "episode_clips": config.episode_clips, "novelty_window": config.novelty_window,
                     "matchings_only": config.matchings_only, "config": dataclasses.asdict(config),
                     "model_step": model.meta.get("step")}
-    checkpoint.save(out / "planner.msgpack", {"params": runner.train_state.params}, planner_meta)
+    host_params = sharding.to_host(runner.train_state.params)
+    if sharding.is_main_process():
+        checkpoint.save(out / "planner.msgpack", {"params": host_params}, planner_meta)
 
     # Evaluation on keys never used in training: one compiled program, the policy chosen by index.
     network = trainer.network
@@ -211,7 +230,8 @@ def main(argv: list[str] | None = None) -> dict:
         seconds_per_update=round(steady, 2),
         total_seconds=round(time.time() - t_start, 1),
     )
-    (out / "result.json").write_text(json.dumps(result, indent=2))
+    if sharding.is_main_process():
+        (out / "result.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
     return result
 

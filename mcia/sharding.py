@@ -222,3 +222,19 @@ def constrain_replicated(tree: Any, mesh: Mesh | None) -> Any:
     if mesh_size(mesh) == 1:
         return tree
     return jax.lax.with_sharding_constraint(tree, replicated(mesh))
+
+
+def is_main_process() -> bool:
+    """True in the process that writes files (process 0; the only one without jax.distributed)."""
+    return jax.process_index() == 0
+
+
+def to_host(tree: Any) -> Any:
+    """Every leaf as a whole NumPy array on this host (for checkpoints and reports). With several
+    processes, arrays split over other hosts' devices are gathered first: a collective, so every
+    process must call it at the same point."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)

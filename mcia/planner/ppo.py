@@ -6,6 +6,10 @@ with ``vmap`` over environments, the GAE scan, epochs and minibatches), ``train_
 n)`` (a ``lax.scan`` of ``n`` updates) and ``train(key)`` (init and the scan over all updates: one
 compiled program). Long runs call ``train_chunk`` from a loop that shows progress and writes
 checkpoints between chunks; the maths is the same function either way.
+
+Given a ``mesh`` (:func:`mcia.sharding.make_mesh`), the environment axis — environment states,
+observations, the per-environment keys and each step's transitions — is split over its devices
+and the parameters and optimiser state are replicated; the results are the single-device ones.
 """
 
 from __future__ import annotations
@@ -18,7 +22,9 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax.training.train_state import TrainState
+from jax.sharding import Mesh
 
+from mcia import sharding
 from mcia.planner.network import Planner, PlannerConfig
 
 
@@ -103,8 +109,34 @@ def make_network(config: PPOConfig) -> Planner:
     return Planner(PlannerConfig(hidden=config.hidden, layers=config.layers))
 
 
-def make_train(config: PPOConfig, env, env_params):
-    """-> an object with pure ``init``, ``update``, ``train_chunk`` and ``train``."""
+def shard_runner(runner: RunnerState, mesh: Mesh | None) -> RunnerState:
+    """Inside ``jit``: the runner laid out over ``mesh``, environment states and observations
+    split on their environment axis ``[num_envs, ...]``, the rest (train state, key, update
+    count) replicated. A no-op without a mesh or with one device."""
+    return RunnerState(sharding.constrain_replicated(runner.train_state, mesh),
+                       sharding.constrain_batch(runner.env_state, mesh), sharding.constrain_batch(runner.obs, mesh),
+                       sharding.constrain_replicated(runner.key, mesh),
+                       sharding.constrain_replicated(runner.update, mesh))
+
+
+def place_runner(runner: RunnerState, mesh: Mesh | None) -> RunnerState:
+    """Outside ``jit``: a runner of host arrays (a loaded checkpoint) placed as
+    :func:`shard_runner` lays it out. Unchanged without a mesh."""
+    if mesh is None:
+        return runner
+    return RunnerState(sharding.replicate(runner.train_state, mesh), sharding.shard_batch(runner.env_state, mesh),
+                       sharding.shard_batch(runner.obs, mesh), sharding.replicate(runner.key, mesh),
+                       sharding.replicate(runner.update, mesh))
+
+
+def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
+    """-> an object with pure ``init``, ``update``, ``train_chunk`` and ``train``.
+
+    mesh: optional device mesh over which the ``num_envs`` environments are split (ValueError
+    unless ``num_envs`` is a multiple of its device count); None or one device: unsharded.
+    """
+    sharding.check_divisible(config.num_envs, mesh, "num_envs")
+    by_env = lambda tree: sharding.constrain_batch(tree, mesh)  # noqa: E731
     network = make_network(config)
     batch_size = config.num_envs * config.num_steps
     minibatch = batch_size // config.num_minibatches
@@ -116,11 +148,12 @@ def make_train(config: PPOConfig, env, env_params):
 
     def init(key: jax.Array) -> RunnerState:
         k_net, k_env, k_run = jax.random.split(key, 3)
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, config.num_envs), env_params)
+        env_keys = by_env(jax.random.split(k_env, config.num_envs))
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(env_keys, env_params)
         params = network.init(k_net, jax.tree_util.tree_map(lambda x: x[0], obs))
         tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr_schedule, eps=1e-5))
         ts = TrainState.create(apply_fn=network.apply, params=params, tx=tx)
-        return RunnerState(ts, env_state, obs, k_run, jnp.int32(0))
+        return shard_runner(RunnerState(ts, env_state, obs, k_run, jnp.int32(0)), mesh)
 
     def env_step(runner: RunnerState, _):
         ts, env_state, obs, key, n = runner
@@ -129,8 +162,9 @@ def make_train(config: PPOConfig, env, env_params):
         action = pi.sample(seed=k_act)
         log_prob = pi.log_prob(action)
         obs2, env_state, reward, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(k_env, config.num_envs), env_state, action, env_params)
-        return RunnerState(ts, env_state, obs2, key, n), Transition(done, action, value, reward, log_prob, obs, info)
+            by_env(jax.random.split(k_env, config.num_envs)), env_state, action, env_params)
+        transition = by_env(Transition(done, action, value, reward, log_prob, obs, info))
+        return RunnerState(ts, by_env(env_state), by_env(obs2), key, n), transition
 
     def update(runner: RunnerState, _=None):
         runner, traj = jax.lax.scan(env_step, runner, None, config.num_steps)
@@ -168,7 +202,8 @@ def make_train(config: PPOConfig, env, env_params):
             "actor_loss": losses[2].mean(),
             "entropy": losses[3].mean(),
         }
-        return RunnerState(ts, runner.env_state, runner.obs, key, runner.update + 1), metrics
+        # The same layout in as out, so that chunk after chunk reuses one compiled program.
+        return shard_runner(RunnerState(ts, runner.env_state, runner.obs, key, runner.update + 1), mesh), metrics
 
     def train_chunk(runner: RunnerState, updates: int):
         return jax.lax.scan(update, runner, None, updates)

@@ -2,7 +2,12 @@
 
     python -m experiments.train_diffusion [--out runs/diffusion] [--steps 20000] [--width 256] ...
 
-Every field of ``mcia.diffusion.train.TrainConfig`` is a flag. Stop it at any time; run the same
+Every field of ``mcia.diffusion.train.TrainConfig`` is a flag. ``--bvh-dir`` may also be the SBU
+Kinect layout (research use only, cite Yun et al. 2012), e.g. the fighting model:
+
+    python -m experiments.train_diffusion --bvh-dir ../shared/data/sbu_interaction \
+        --motion-type fighting --stride 1 --out runs/fighting
+ Stop it at any time; run the same
 command again and it continues from the last checkpoint (step count and curve continue).
 """
 
@@ -18,7 +23,8 @@ from mcia.diffusion.train import TrainConfig, train
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(TrainConfig, argv, description=__doc__)
     dataset, path, _ = prepare(
-        DatasetConfig(bvh_dir=config.bvh_dir, out=config.data_dir, window=config.window, stride=config.stride)
+        DatasetConfig(bvh_dir=config.bvh_dir, out=config.data_dir, window=config.window, stride=config.stride,
+                      classes=config.classes)
     )
     print(f"dataset {path}: {dataset.meta['train_windows']} train / {dataset.meta['test_windows']} "
           f"held-out windows (held-out pairs {dataset.meta['test_pairs']})")
@@ -29,6 +35,9 @@ def main(argv: list[str] | None = None) -> dict:
         dataset.stats,
         motion_types=(config.motion_type,),
         extra_meta={"data": dataset.meta},
+        train_valid=dataset.train_valid,
+        val_valid=dataset.test_valid,
+        feature_valid=dataset.feature_valid,
     )
     print(json.dumps(record))
     return record

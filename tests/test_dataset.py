@@ -56,7 +56,8 @@ def test_windows_are_canonical_and_split_by_trial(small_dataset):
 def test_partner_distance_preserved_by_canonicalisation(small_dataset):
     config, dataset, _, _ = small_dataset
     (motion,) = cmu.load_duets(config.bvh_dir, trials=["10"])
-    windows = motion_windows(motion, config.window, config.stride)
+    windows, valid = motion_windows(motion, config.window, config.stride)
+    assert valid.shape == windows.shape[:1] + (config.window,) and valid.min() == 1.0
     pos = np.asarray(rep.features_to_positions(windows))
     d_canon = np.linalg.norm(pos[:, 0, :, 0] - pos[:, 1, :, 0], axis=-1)  # [n, 40]
     starts = np.arange(len(windows)) * config.stride

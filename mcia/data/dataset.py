@@ -1,5 +1,13 @@
 """The windowed two-person dataset: canonical feature windows, split by trial, cached on disk.
 
+Two source layouts are read: a directory of BVH partner pairs (CMU duets, :mod:`mcia.data.cmu`)
+and the SBU Kinect layout ``<set>/<class>/<take>/skeleton_pos.txt`` (:mod:`mcia.data.sbu`;
+research use only, cite Yun et al. 2012), told apart by what the directory holds. SBU sequences
+are short, so a sequence shorter than a window (but at least ``min_frames`` long) gives one
+window padded with its last frame, and the padded frames are marked invalid; SBU's rotations are
+marked invalid feature-wise. The masks travel with the dataset (``train_valid``/``test_valid``
+per frame, ``feature_valid`` per feature) and the training loss ignores what they mark.
+
 A window is ``window`` frames of features ``[2, window, 262]`` computed from ``window + 1``
 frames of positions (the last frame only feeds the velocities and contacts), canonicalised to
 person A at its first frame (SPEC §2.2). Trials are split whole (never windows) into train and
@@ -21,11 +29,11 @@ import jax
 import numpy as np
 
 from mcia import representation as rep
-from mcia.data import cmu
+from mcia.data import cmu, sbu
 from mcia.data.skeleton import FPS, PELVIS
 
 # Bump when the meaning of cached arrays changes.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 # Held-out pairs (SPEC §2: split by trial). 05 and 12 are clean trials (no glitch notes in
 # SOURCE.md) with typical partner distances (medians 0.81 and 0.68 m).
@@ -36,11 +44,20 @@ DEFAULT_TEST_TRIALS = ("05", "12")
 class DatasetConfig:
     """Where the data comes from and how it is cut into windows."""
 
-    bvh_dir: str = str(cmu.DEFAULT_DUET_DIR)
+    bvh_dir: str = str(cmu.DEFAULT_DUET_DIR)  # BVH pairs, or the SBU layout (detected)
     out: str = "data"  # cache directory (ignored by git)
     window: int = 40  # frames of features per window, at 30 fps
     stride: int = 5  # frames between window starts
-    test_trials: tuple[str, ...] = DEFAULT_TEST_TRIALS
+    # Held-out trials (BVH: trial numbers) or participant sets (SBU); empty: the layout's default
+    # (DEFAULT_TEST_TRIALS, or sbu.DEFAULT_TEST_SETS).
+    test_trials: tuple[str, ...] = ()
+    classes: tuple[str, ...] = sbu.FIGHTING_CLASSES  # SBU classes to read (ignored for BVH)
+    min_frames: int = 21  # shorter sequences are dropped; between this and window + 1: padded
+
+    def resolved_test_trials(self) -> tuple[str, ...]:
+        if self.test_trials:
+            return tuple(self.test_trials)
+        return sbu.DEFAULT_TEST_SETS if sbu.is_sbu_layout(self.bvh_dir) else DEFAULT_TEST_TRIALS
 
 
 class MotionDataset(NamedTuple):
@@ -48,8 +65,26 @@ class MotionDataset(NamedTuple):
 
     train: np.ndarray  # [N, 2, window, 262]
     test: np.ndarray  # [M, 2, window, 262]
-    stats: rep.NormStats  # mean/std [262] from the training split
+    stats: rep.NormStats  # mean/std [262] from the training split (valid frames only)
     meta: dict
+    train_valid: np.ndarray | None = None  # [N, window] 1 where the frame is real data
+    test_valid: np.ndarray | None = None  # [M, window]
+    feature_valid: np.ndarray | None = None  # [262] 1 where the source has the feature
+
+    def train_mask(self) -> np.ndarray:
+        """``[N, 1, window, 262]`` loss mask of the training windows (broadcasts over persons)."""
+        return _loss_mask(self.train, self.train_valid, self.feature_valid)
+
+    def test_mask(self) -> np.ndarray:
+        """``[M, 1, window, 262]`` loss mask of the held-out windows."""
+        return _loss_mask(self.test, self.test_valid, self.feature_valid)
+
+
+def _loss_mask(x: np.ndarray, frames: np.ndarray | None, features: np.ndarray | None) -> np.ndarray:
+    n, _, w, d = x.shape
+    fr = np.ones((n, w), np.float32) if frames is None else np.asarray(frames, np.float32)
+    fe = np.ones((d,), np.float32) if features is None else np.asarray(features, np.float32)
+    return fr[:, None, :, None] * fe[None, None, None, :]
 
 
 def file_digest(path: str | os.PathLike) -> str:
@@ -77,22 +112,45 @@ def window_starts(frames: int, window: int, stride: int) -> np.ndarray:
 _window_features = jax.jit(jax.vmap(lambda p, r: rep.window_features(p, r)[0]))
 
 
-def motion_windows(motion: cmu.TwoPersonMotion, window: int, stride: int) -> np.ndarray:
-    """All canonical feature windows of one trial. -> [n, 2, window, 262] float32."""
-    starts = window_starts(motion.positions.shape[1], window, stride)
+_window_features_norot = jax.jit(jax.vmap(lambda p: rep.window_features(p, None)[0]))
+
+
+def motion_windows(
+    motion: cmu.TwoPersonMotion, window: int, stride: int, min_frames: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """All canonical feature windows of one trial and their frame validity.
+
+    -> (``[n, 2, window, 262]`` float32, ``[n, window]`` float32). A trial of ``F`` frames with
+    ``min_frames <= F < window + 1`` gives one window padded with its last frame; its frames from
+    ``F - 1`` on are invalid (the last real frame has no velocity). ``min_frames=None``: no padding.
+    """
+    frames = motion.positions.shape[1]
+    starts = window_starts(frames, window, stride)
+    valid_len = window
     if len(starts) == 0:
-        return np.zeros((0, 2, window, rep.FEATURE_DIM), np.float32)
-    idx = starts[:, None] + np.arange(window + 1)[None, :]  # [n, window+1]
+        if min_frames is None or frames < max(min_frames, 2):
+            return np.zeros((0, 2, window, rep.FEATURE_DIM), np.float32), np.zeros((0, window), np.float32)
+        starts = np.zeros((1,), np.int64)
+        valid_len = frames - 1
+    idx = np.minimum(starts[:, None] + np.arange(window + 1)[None, :], frames - 1)  # [n, window+1]
     pos = np.moveaxis(motion.positions[:, idx], 1, 0)  # [n, 2, window+1, 22, 3]
-    rot = np.moveaxis(motion.rotations[:, idx], 1, 0)  # [n, 2, window+1, 22, 3, 3]
+    rot = None if motion.rotations is None else np.moveaxis(motion.rotations[:, idx], 1, 0)
     out = []
     for i in range(0, len(starts), 256):  # bounded batches keep memory flat on long trials
-        out.append(np.asarray(_window_features(pos[i : i + 256], rot[i : i + 256])))
-    return np.concatenate(out).astype(np.float32)
+        if rot is None:
+            out.append(np.asarray(_window_features_norot(pos[i : i + 256])))
+        else:
+            out.append(np.asarray(_window_features(pos[i : i + 256], rot[i : i + 256])))
+    valid = np.zeros((len(starts), window), np.float32)
+    valid[:, :valid_len] = 1.0
+    return np.concatenate(out).astype(np.float32), valid
 
 
 def trial_of(motion: cmu.TwoPersonMotion) -> str:
-    """The trial number NN of a ``60_NN+61_NN`` pair (or the pair name for other data)."""
+    """The split unit of a motion: the trial number NN of a ``60_NN+61_NN`` pair, the
+    participant set of an SBU sequence (``s01s02/08/002`` -> ``s01s02``), or the pair name."""
+    if "/" in motion.name:
+        return sbu.set_of(motion)
     first = motion.name.split("+")[0]
     parts = first.split("_")
     return parts[1] if len(parts) > 1 else first
@@ -114,24 +172,32 @@ def build_dataset(
 ) -> MotionDataset:
     """Cut trials into windows, split by trial, compute the training statistics."""
     trials = [trial_of(m) for m in motions]
-    test_set = held_out_trials(trials, config.test_trials)
+    test_set = held_out_trials(trials, config.resolved_test_trials())
+    sbu_layout = any(m.rotations is None for m in motions)
+    min_frames = config.min_frames if sbu_layout else None
     train, test = [], []
+    dropped = 0
     for motion, trial in zip(motions, trials):
-        (test if trial in test_set else train).append(motion_windows(motion, config.window, config.stride))
-    if not train or sum(len(w) for w in train) == 0:
+        windows = motion_windows(motion, config.window, config.stride, min_frames)
+        dropped += len(windows[0]) == 0
+        (test if trial in test_set else train).append(windows)
+    if not train or sum(len(w) for w, _ in train) == 0:
         raise ValueError("no training windows: every loaded pair is held out or too short")
-    train_x = np.concatenate(train)
-    test_x = np.concatenate(test) if test else np.zeros((0, 2, config.window, rep.FEATURE_DIM), np.float32)
-    stats = rep.compute_norm_stats(train_x)
+    empty = (np.zeros((0, 2, config.window, rep.FEATURE_DIM), np.float32), np.zeros((0, config.window), np.float32))
+    train_x, train_v = (np.concatenate(a) for a in zip(*train))
+    test_x, test_v = (np.concatenate(a) for a in zip(*test)) if test else empty
+    feature_valid = sbu.FEATURE_VALID.copy() if sbu_layout else np.ones((rep.FEATURE_DIM,), np.float32)
+    stats = rep.compute_norm_stats(train_x.transpose(0, 2, 1, 3)[train_v > 0])  # valid frames only
     hip = np.concatenate([horizontal_partner_distance(m.positions) for m in motions])
     train_hip = np.concatenate(
         [horizontal_partner_distance(m.positions) for m, t in zip(motions, trials) if t not in test_set]
     )
-    contacts = train_x[..., rep.CONTACTS]
+    contacts = train_x[..., rep.CONTACTS].transpose(0, 2, 1, 3)[train_v > 0]
     meta = {
+        "source": "sbu_kinect" if sbu_layout else "bvh_pairs",
         "pairs": len(motions),
-        "train_pairs": sorted(t for t in trials if t not in test_set),
-        "test_pairs": sorted(t for t in trials if t in test_set),
+        "train_pairs": sorted(set(t for t in trials if t not in test_set)),
+        "test_pairs": sorted(set(t for t in trials if t in test_set)),
         "frames_per_person": int(sum(m.positions.shape[1] for m in motions)),
         "fps": FPS,
         "feature_dim": rep.FEATURE_DIM,
@@ -140,13 +206,19 @@ def build_dataset(
         "windows": int(len(train_x) + len(test_x)),
         "train_windows": int(len(train_x)),
         "test_windows": int(len(test_x)),
+        "padded_windows": int((train_v.min(axis=1) == 0).sum() + (test_v.min(axis=1) == 0).sum()),
+        "dropped_sequences": int(dropped),
+        "valid_features": int(feature_valid.sum()),
         "median_partner_hip_distance_m": float(np.median(hip)),
         "train_median_partner_hip_distance_m": float(np.median(train_hip)),
         "foot_contact_share": float(contacts.max(axis=-1).mean()),
         "source_sha256": source_digests,
         "cache_version": CACHE_VERSION,
     }
-    return MotionDataset(train_x, test_x, stats, meta)
+    if sbu_layout:
+        meta["classes"] = sorted(set(m.name.split("/")[1] for m in motions))
+        meta["terms"] = "SBU Kinect Interaction: research use only; cite Yun et al., CVPR Workshops (HAU3D) 2012"
+    return MotionDataset(train_x, test_x, stats, meta, train_v, test_v, feature_valid)
 
 
 def cache_key(config: DatasetConfig, source_digests: dict) -> str:
@@ -156,7 +228,9 @@ def cache_key(config: DatasetConfig, source_digests: dict) -> str:
             "sources": source_digests,
             "window": config.window,
             "stride": config.stride,
-            "test": sorted(config.test_trials),
+            "test": sorted(config.resolved_test_trials()),
+            "classes": sorted(config.classes) if sbu.is_sbu_layout(config.bvh_dir) else None,
+            "min_frames": config.min_frames if sbu.is_sbu_layout(config.bvh_dir) else None,
             "version": CACHE_VERSION,
         },
         sort_keys=True,
@@ -175,6 +249,9 @@ def _save_atomic(path: Path, dataset: MotionDataset) -> None:
         mean=np.asarray(dataset.stats.mean),
         std=np.asarray(dataset.stats.std),
         meta=np.array(json.dumps(dataset.meta)),
+        train_valid=dataset.train_valid,
+        test_valid=dataset.test_valid,
+        feature_valid=dataset.feature_valid,
     )
     os.replace(tmp, path)
 
@@ -183,29 +260,42 @@ def load_cached(path: str | os.PathLike) -> MotionDataset:
     """Read a dataset file written by :func:`prepare`."""
     with np.load(path) as z:
         return MotionDataset(
-            z["train"], z["test"], rep.NormStats(z["mean"], z["std"]), json.loads(str(z["meta"]))
+            z["train"], z["test"], rep.NormStats(z["mean"], z["std"]), json.loads(str(z["meta"])),
+            z["train_valid"], z["test_valid"], z["feature_valid"],
         )
 
 
-def prepare(config: DatasetConfig = DatasetConfig(), verbose: bool = False) -> tuple[MotionDataset, Path, bool]:
-    """Load, window and cache the duet dataset; reuse the cache when nothing changed.
-
-    Returns (dataset, cache file, rebuilt?).
-    """
+def _sources(config: DatasetConfig) -> tuple[str, list[Path], object]:
+    """(layout name, source files, loader thunk) of ``config.bvh_dir``."""
+    if sbu.is_sbu_layout(config.bvh_dir):
+        files = [p for *_, p in sbu.find_sequences(config.bvh_dir)]
+        return "sbu", files, lambda: sbu.load_sbu(config.bvh_dir, config.classes)
     pairs = cmu.find_pairs(config.bvh_dir)
     if not pairs:
         raise ValueError(f"{config.bvh_dir}: no usable BVH pair found")
+    files = [p for _, a, b in pairs for p in (a, b)]
+    return "duets", files, lambda: [cmu.load_pair(a, b) for _, a, b in pairs]
+
+
+def prepare(config: DatasetConfig = DatasetConfig(), verbose: bool = False) -> tuple[MotionDataset, Path, bool]:
+    """Load, window and cache the dataset of ``config.bvh_dir`` (BVH pairs or the SBU layout);
+    reuse the cache when nothing changed.
+
+    Returns (dataset, cache file, rebuilt?).
+    """
+    layout, files, load = _sources(config)
+    root = Path(config.bvh_dir)
     digests = {}
-    for _, path_a, path_b in pairs:
-        for p in (path_a, path_b):
-            digests[Path(p).name] = file_digest(p)
-    path = Path(config.out) / f"duets_{cache_key(config, digests)}.npz"
+    for p in files:
+        name = Path(p).name if layout == "duets" else str(Path(p).relative_to(root))
+        digests[name] = file_digest(p)
+    path = Path(config.out) / f"{layout}_{cache_key(config, digests)}.npz"
     if path.exists():
         try:
             return load_cached(path), path, False
         except (OSError, ValueError, KeyError):
             pass  # a damaged cache is rebuilt, never trusted
-    motions = [cmu.load_pair(a, b) for _, a, b in pairs]
+    motions = load()
     dataset = build_dataset(motions, config, digests)
     _save_atomic(path, dataset)
     return dataset, path, True

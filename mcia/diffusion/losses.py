@@ -80,8 +80,10 @@ def diffusion_loss(
       pred, target: normalised windows [B, 2, F, 262].
       t: diffusion steps [B].
       stats: normalisation statistics of the training split.
-      feature_mask: optional [262] or [B, 2, F, 262] validity of the target's features (1 where
-        the source has the feature); masked features add nothing to the MSE.
+      feature_mask: optional validity of the target's features, broadcastable to [B, 2, F, 262]
+        ([262], or [B, 1, F, 262] for per-frame validity): 1 where the source has the feature.
+        Masked features add nothing to the MSE; geometric terms skip joints whose positions are
+        masked (velocity, bones, feet, distance map) and frames where a person is masked (facing).
     """
     chex.assert_rank(pred, 4)
     chex.assert_equal_shape([pred, target])
@@ -115,7 +117,8 @@ def diffusion_loss(
     dm_w = (dm_t < weights.distance_map_threshold_m) * geom[:, None, None, None] * pv
     dmap = _masked_mean((dm_p - dm_t) ** 2, dm_w)
 
-    face_w = jnp.broadcast_to(geom[:, None, None], (pred.shape[0], pred.shape[2], 2))
+    both_valid = pos_valid[:, 0].min(axis=-1) * pos_valid[:, 1].min(axis=-1)  # [B, F]
+    face_w = jnp.broadcast_to((geom[:, None] * both_valid)[..., None], (pred.shape[0], pred.shape[2], 2))
     facing = _masked_mean((relative_facing(pos_p) - relative_facing(pos_t)) ** 2, face_w)
 
     total = (

@@ -37,6 +37,7 @@ class TrainConfig:
     window: int = 40
     stride: int = 5
     motion_type: str = "salsa"
+    classes: tuple[str, ...] = ("03", "04", "08")  # SBU classes, when bvh_dir is the SBU layout
     # model
     width: int = 256
     blocks: int = 4
@@ -116,19 +117,24 @@ def make_train_step(
     motion_type: int = 0,
     null_type: int = 1,
 ):
-    """Returns a jitted ``step(state, data [N, 2, F, 262] un-normalised) -> (state, LossTerms)``."""
+    """Returns a jitted ``step(state, data [N, 2, F, 262] un-normalised, frame_valid [N, F] | None,
+    feature_valid [262] | None) -> (state, LossTerms)``. The validity masks (1 = real data) are
+    mirror- and swap-invariant by construction (per frame, shared by both persons; per feature,
+    the same for left and right), so they survive the augmentation unchanged."""
     tx = make_optimizer(config)
 
-    def loss_fn(params, x0, t, noise, types, dropout_key):
+    def loss_fn(params, x0, t, noise, types, dropout_key, mask):
         x_t = q_sample(schedule, x0, t, noise)
         pred = model.apply(params, x_t, t, types, deterministic=False, rngs={"dropout": dropout_key})
-        terms = diffusion_loss(pred, x0, t, stats, weights)
+        terms = diffusion_loss(pred, x0, t, stats, weights, mask)
         return terms.total, terms
 
     @jax.jit
-    def step(state: TrainState, data: jax.Array):
+    def step(state: TrainState, data: jax.Array, frame_valid: jax.Array | None = None,
+             feature_valid: jax.Array | None = None):
         key, k_idx, k_aug, k_t, k_noise, k_drop, k_cfg = jax.random.split(state.key, 7)
         idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.shape[0])
+        mask = loss_mask(None if frame_valid is None else frame_valid[idx], feature_valid)
         raw = data[idx]
         raw = jax.vmap(rep.augment)(jax.random.split(k_aug, config.batch_size), raw)
         x0 = rep.normalize(raw, stats)
@@ -137,7 +143,7 @@ def make_train_step(
         drop = jax.random.uniform(k_cfg, (config.batch_size,)) < config.cfg_drop
         types = jnp.where(drop, null_type, motion_type).astype(jnp.int32)
         (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, x0, t, noise, types, k_drop
+            state.params, x0, t, noise, types, k_drop, mask
         )
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -147,6 +153,17 @@ def make_train_step(
         return TrainState(state.step + 1, params, ema, opt_state, key), terms
 
     return step
+
+
+def loss_mask(frame_valid: jax.Array | None, feature_valid: jax.Array | None) -> jax.Array | None:
+    """``[B, F]`` frame and ``[262]`` feature validity -> a loss mask ``[B, 1, F, 262]`` (or
+    ``[262]``, or None when both are None)."""
+    if frame_valid is None and feature_valid is None:
+        return None
+    fe = jnp.ones((rep.FEATURE_DIM,), jnp.float32) if feature_valid is None else feature_valid
+    if frame_valid is None:
+        return fe
+    return frame_valid[:, None, :, None] * fe[None, None, None, :]
 
 
 def make_eval_loss(
@@ -160,14 +177,15 @@ def make_eval_loss(
     """A deterministic validation loss: fixed windows, fixed steps spread over [0, T), fixed noise."""
 
     @jax.jit
-    def eval_loss(params, data: jax.Array, key: jax.Array) -> LossTerms:
+    def eval_loss(params, data: jax.Array, key: jax.Array, frame_valid: jax.Array | None = None,
+                  feature_valid: jax.Array | None = None) -> LossTerms:
         n = data.shape[0]
         x0 = rep.normalize(data, stats)
         t = (jnp.arange(n) * schedule.betas.shape[0] // n).astype(jnp.int32)
         noise = jax.random.normal(key, x0.shape)
         x_t = q_sample(schedule, x0, t, noise)
         pred = model.apply(params, x_t, t, jnp.full((n,), motion_type, jnp.int32), deterministic=True)
-        return diffusion_loss(pred, x0, t, stats, weights)
+        return diffusion_loss(pred, x0, t, stats, weights, loss_mask(frame_valid, feature_valid))
 
     return eval_loss
 
@@ -217,8 +235,14 @@ def train(
     extra_meta: dict | None = None,
     progress: bool = True,
     weights: LossWeights = LossWeights(),
+    train_valid: np.ndarray | None = None,
+    val_valid: np.ndarray | None = None,
+    feature_valid: np.ndarray | None = None,
 ) -> dict:
     """Train (or resume) in ``config.out``; returns the final record.
+
+    ``train_valid [N, F]`` / ``val_valid [M, F]`` (frames) and ``feature_valid [262]`` are the
+    dataset's validity masks (``MotionDataset``); None means everything is real data.
 
     Files in ``config.out``: ``checkpoint.msgpack`` (last good state), ``log.csv``,
     ``loss.png``, ``model.msgpack`` (EMA parameters + stats + config, what sampling loads).
@@ -249,10 +273,16 @@ def train(
     step_fn = make_train_step(config, model, schedule, stats, weights, motion_index, null_index)
     eval_fn = make_eval_loss(config, model, schedule, stats, weights, motion_index)
     data = jnp.asarray(train_data, jnp.float32)
-    val = None
+    data_valid = None if train_valid is None else jnp.asarray(train_valid, jnp.float32)
+    fe_valid = None if feature_valid is None else jnp.asarray(feature_valid, jnp.float32)
+    if data_valid is not None and data_valid.shape != data.shape[:1] + data.shape[2:3]:
+        raise ValueError(f"train_valid must be [windows, frames] = {data.shape[:1] + data.shape[2:3]}, "
+                         f"got {data_valid.shape}")
+    val = val_v = None
     if len(val_data):
         sel = np.linspace(0, len(val_data) - 1, min(config.val_windows, len(val_data))).astype(int)
         val = jnp.asarray(val_data[sel], jnp.float32)
+        val_v = None if val_valid is None else jnp.asarray(np.asarray(val_valid)[sel], jnp.float32)
     val_key = jax.random.PRNGKey(12345)
 
     def meta_for(step: int) -> dict:
@@ -279,7 +309,7 @@ def train(
     lr_schedule = learning_rate(config)
     compile_t = time.time()
     for s in range(start, config.steps):
-        state, terms = step_fn(state, data)
+        state, terms = step_fn(state, data, data_valid, fe_valid)
         if s == start:
             jax.block_until_ready(terms.total)
             compile_seconds = time.time() - compile_t
@@ -303,7 +333,7 @@ def train(
                    "val_loss": "", "val_mse": "", "lr": float(lr_schedule(step)),
                    "seconds": round(time.time() - t0, 2)}
             if val is not None and (step % config.val_every == 0 or step == config.steps):
-                vt = eval_fn(state.ema_params, val, val_key)
+                vt = eval_fn(state.ema_params, val, val_key, val_v, fe_valid)
                 row["val_loss"], row["val_mse"] = float(vt.total), float(vt.mse)
             rows.append(row)
             bar.set_postfix(loss=f"{mean.total:.4f}", val=row["val_loss"] and f"{row['val_loss']:.4f}")

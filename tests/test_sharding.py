@@ -101,6 +101,21 @@ def test_devices_flag_may_change_on_resume():
     assert main_ppo.MainConfig().devices == 0
 
 
+def test_scaling_benchmark_worker_gets_the_same_settings():
+    import dataclasses
+
+    from benchmarks import scaling
+    from mcia.cli import parse_config
+
+    config = scaling.ScalingConfig(devices=(1, 2), tiny=True, envs=4, ddim_steps=1, order="parallel")
+    argv = scaling._worker_argv(config, 2)
+    assert argv[1:3] == ["-m", "benchmarks.scaling"]
+    worker = parse_config(scaling.ScalingConfig, argv[3:])
+    assert worker == dataclasses.replace(config, worker=2, devices=scaling.ScalingConfig().devices)
+    with pytest.raises(ValueError, match=r"--envs 6 is not divisible by the device count\(s\) \[4\]"):
+        scaling.main(["--envs", "6", "--devices", "1", "2", "4"])
+
+
 # =========================================================================== forced host devices
 
 

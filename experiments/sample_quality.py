@@ -56,7 +56,7 @@ class SampleQualityConfig:
     steps: int = SamplerConfig.num_steps  # DDIM steps
     cfg_scale: float = 1.0  # classifier-free guidance (1 = conditional only)
     seed: int = 0
-    bvh_dir: str = str(cmu.DEFAULT_DUET_DIR)
+    bvh_dir: Optional[str] = None  # None = the directory the model was trained on (its meta), else the duets
     data_dir: str = "data"  # dataset cache
     observed_frames: int = 10  # H: frames given to the inpainted samples
     motion_type: Optional[str] = None  # None = the model's first motion type
@@ -151,21 +151,28 @@ def write_pictures(out: Path, kinds: dict, data_hip: np.ndarray, animated: int, 
 
 
 def held_out_windows(config: SampleQualityConfig, meta: dict) -> tuple[np.ndarray, dict]:
-    """The held-out test windows of the model's own split (its window, stride, held-out pairs)."""
+    """The complete held-out test windows of the model's own split (its data directory, window,
+    stride, classes, held-out pairs or sets); windows padded past a short sequence's end are left out."""
     train_config = meta.get("train_config", {})
-    test_pairs = tuple(meta.get("data", {}).get("test_pairs", ())) or DatasetConfig.test_trials
+    test_pairs = tuple(meta.get("data", {}).get("test_pairs", ()))
+    bvh_dir = config.bvh_dir or train_config.get("bvh_dir") or str(cmu.DEFAULT_DUET_DIR)
     dataset, path, _ = prepare(
         DatasetConfig(
-            bvh_dir=config.bvh_dir,
+            bvh_dir=bvh_dir,
             out=config.data_dir,
             window=int(train_config.get("window", DatasetConfig.window)),
             stride=int(train_config.get("stride", DatasetConfig.stride)),
             test_trials=test_pairs,
+            classes=tuple(train_config.get("classes", DatasetConfig.classes)),
         )
     )
-    if len(dataset.test) == 0:
-        raise ValueError(f"{config.bvh_dir}: no held-out windows (held-out pairs {list(test_pairs)} not found)")
-    return dataset.test, {"cache": str(path), "test_pairs": dataset.meta["test_pairs"], "test_windows": len(dataset.test)}
+    test = dataset.test
+    if dataset.test_valid is not None and len(test):
+        test = test[dataset.test_valid.min(axis=1) > 0]
+    if len(test) == 0:
+        raise ValueError(f"{bvh_dir}: no held-out windows (held-out pairs {list(test_pairs)} not found)")
+    return test, {"cache": str(path), "data": bvh_dir, "test_pairs": dataset.meta["test_pairs"],
+                  "test_windows": len(test)}
 
 
 def main(argv: list[str] | None = None) -> dict:

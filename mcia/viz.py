@@ -474,6 +474,37 @@ def plot_densities(series: Mapping[str, np.ndarray], path, xlabel: str = "hip di
     return path
 
 
+def plot_binned_densities(series: Mapping[str, tuple[np.ndarray, np.ndarray]], path,
+                          xlabel: str = "hip distance (m)", xmax: float | None = None) -> Path:
+    """Densities of already-binned counts (``{name: (edges [B + 1], counts [B])}``), e.g. the
+    hip-distance histograms a batched evaluation returns (paper Fig. 6); PNG."""
+    if not series:
+        raise ValueError("series must hold at least one named (edges, counts) pair")
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
+    for i, (name, (edges, counts)) in enumerate(series.items()):
+        edges, counts = np.asarray(edges, np.float64), np.asarray(counts, np.float64)
+        if edges.shape != (counts.size + 1,):
+            raise ValueError(f"series {name!r}: {edges.size} edges for {counts.size} counts (need counts + 1)")
+        total = counts.sum()
+        if not np.isfinite(total) or total <= 0:
+            raise ValueError(f"series {name!r} holds no samples")
+        density = counts / (total * np.diff(edges))
+        color = PALETTE[(i + 3) % len(PALETTE)]
+        ax.stairs(density, edges, label=name, color=color, linewidth=1.6)
+        ax.stairs(density, edges, color=color, alpha=0.12, fill=True)
+    if xmax is not None:
+        ax.set_xlim(0, xmax)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("density")
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_histogram_comparison(
     values_a, values_b, path, labels: tuple[str, str] = ("samples", "data"), xlabel: str = "hip distance (m)", bins: int = 50
 ) -> Path:

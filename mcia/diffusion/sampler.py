@@ -38,6 +38,10 @@ class SamplerConfig:
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
     guidance_scale: float = 1.0  # s in x0 + s · ∇J(x0)
     eta: float = 0.0  # DDIM stochasticity; 0 = deterministic given the initial noise
+    # Feed the observed entries to the network clean (not noised) at every step, as models trained
+    # with observed-prefix conditioning (TrainConfig.prefix_prob > 0) saw them. False is plain
+    # replacement inpainting, which leaves a jump at the seam (docs/DECISIONS.md).
+    clean_observed: bool = True
 
     def __post_init__(self):
         if self.num_steps < 1:
@@ -147,7 +151,8 @@ def sample(
 
     def step(x_t, inputs):
         t, t_prev, k = inputs
-        x0 = predict_x0(denoise_fn, x_t, t, motion_type, config.cfg_scale, null_motion_type)
+        x_in = inpaint(x_t, observed, mask) if config.clean_observed else x_t
+        x0 = predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type)
         x0 = inpaint(x0, observed, mask)
         if guidance_fn is not None:
             x0 = guide(x0, guidance_fn, config.guidance_scale, mask, guidance_precondition)

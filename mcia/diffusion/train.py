@@ -52,6 +52,12 @@ class TrainConfig:
     weight_decay: float = 2e-5
     grad_clip: float = 0.5
     cfg_drop: float = 0.1  # share of samples trained with the null motion type
+    # Observed-prefix conditioning (what inpainting needs): this share of samples gets its first
+    # prefix_frames frames clean in the network input (3/4 of them for both persons, 1/4 for one
+    # person: a virtual partner), as the sampler gives observed frames (SamplerConfig.clean_observed).
+    prefix_prob: float = 0.5
+    prefix_frames: int = 10
+    init_from: str = ""  # a model.msgpack to start from (fine-tuning); "" = random initialisation
     ema_decay: float = 0.999
     diffusion_steps: int = 1000
     # bookkeeping
@@ -123,8 +129,9 @@ def make_train_step(
     the same for left and right), so they survive the augmentation unchanged."""
     tx = make_optimizer(config)
 
-    def loss_fn(params, x0, t, noise, types, dropout_key, mask):
+    def loss_fn(params, x0, t, noise, types, dropout_key, mask, given):
         x_t = q_sample(schedule, x0, t, noise)
+        x_t = jnp.where(given > 0, x0, x_t)  # observed frames enter clean
         pred = model.apply(params, x_t, t, types, deterministic=False, rngs={"dropout": dropout_key})
         terms = diffusion_loss(pred, x0, t, stats, weights, mask)
         return terms.total, terms
@@ -132,7 +139,7 @@ def make_train_step(
     @jax.jit
     def step(state: TrainState, data: jax.Array, frame_valid: jax.Array | None = None,
              feature_valid: jax.Array | None = None):
-        key, k_idx, k_aug, k_t, k_noise, k_drop, k_cfg = jax.random.split(state.key, 7)
+        key, k_idx, k_aug, k_t, k_noise, k_drop, k_cfg, k_pre = jax.random.split(state.key, 8)
         idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.shape[0])
         mask = loss_mask(None if frame_valid is None else frame_valid[idx], feature_valid)
         raw = data[idx]
@@ -143,7 +150,7 @@ def make_train_step(
         drop = jax.random.uniform(k_cfg, (config.batch_size,)) < config.cfg_drop
         types = jnp.where(drop, null_type, motion_type).astype(jnp.int32)
         (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, x0, t, noise, types, k_drop, mask
+            state.params, x0, t, noise, types, k_drop, mask, prefix_mask(k_pre, x0.shape, config)
         )
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -153,6 +160,21 @@ def make_train_step(
         return TrainState(state.step + 1, params, ema, opt_state, key), terms
 
     return step
+
+
+def prefix_mask(key: jax.Array, shape: tuple, config: TrainConfig) -> jax.Array:
+    """``[B, 2, F, 1]`` 1 on the frames a sample gets clean (observed-prefix conditioning):
+    with probability ``prefix_prob`` the first ``prefix_frames`` frames, of both persons (3/4)
+    or of one random person (1/4); otherwise none."""
+    b, _, f, _ = shape
+    k_u, k_who = jax.random.split(key)
+    u = jax.random.uniform(k_u, (b,))
+    both = u < 0.75 * config.prefix_prob
+    one = (u >= 0.75 * config.prefix_prob) & (u < config.prefix_prob)
+    who = jax.random.bernoulli(k_who, 0.5, (b,))
+    person = jnp.stack([both | (one & who), both | (one & ~who)], axis=1)  # [B, 2]
+    frames = jnp.arange(f) < config.prefix_frames  # [F]
+    return (person[:, :, None] & frames[None, None, :]).astype(jnp.float32)[..., None]
 
 
 def loss_mask(frame_valid: jax.Array | None, feature_valid: jax.Array | None) -> jax.Array | None:
@@ -222,6 +244,23 @@ def _plot_log(rows: list[dict], path: Path) -> None:
                     ylabel="loss")
 
 
+def _init_from(state: TrainState, path: str, model_config: DenoiserConfig) -> TrainState:
+    """Start from a trained ``model.msgpack`` (its EMA parameters become parameters and EMA)."""
+    tree, meta = checkpoint.load(path)
+    if meta.get("model") != dataclasses.asdict(model_config):
+        raise ValueError(f"--init-from {path}: a model of another config {meta.get('model')}, "
+                         f"this run's is {dataclasses.asdict(model_config)}")
+    from flax import serialization
+
+    try:
+        loaded = serialization.from_state_dict(state.params, tree["params"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--init-from {path}: parameters do not fit this model: {e}") from e
+    params = jax.tree_util.tree_map(lambda ref, x: jnp.asarray(x, ref.dtype), state.params, loaded)
+    print(f"initialised from {path} (trained {meta.get('step')} steps)")
+    return state._replace(params=params, ema_params=params)
+
+
 def _finite(tree) -> bool:
     return bool(all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)))
 
@@ -262,6 +301,8 @@ def train(
 
     state = init_state(config, model, jax.random.PRNGKey(config.seed))
     ckpt_path = out / "checkpoint.msgpack"
+    if config.init_from and not ckpt_path.exists():
+        state = _init_from(state, config.init_from, model_config)
     log_path = out / "log.csv"
     rows: list[dict] = []
     if ckpt_path.exists():

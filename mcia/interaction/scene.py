@@ -168,7 +168,9 @@ def placement_frames(characters: int, capacity: int, spacing: float = 2.5, facin
     """Where pairs start: pair p of the scene on a square grid with ``spacing`` metres.
 
     facing: "random" (uniform yaw per pair), "centre" (every pair's A faces the grid centre)
-    or "same" (all face +Z). -> (yaw ``[C // 2]``, origin ``[C // 2, 3]``) per pair slot.
+    or "same" (all face +Z). -> (yaw ``[C // 2]``, origin ``[C // 2, 3]``) per pair slot. The
+    grid depends only on the sizes (numpy); a random yaw is drawn with ``key`` as a jax array, so
+    a scene start traces under ``jit``/``vmap`` over keys.
     """
     pairs = capacity // 2
     side = math.ceil(math.sqrt(pairs))
@@ -177,8 +179,8 @@ def placement_frames(characters: int, capacity: int, spacing: float = 2.5, facin
     origin = np.stack([grid[:, 0], np.zeros(pairs, np.float32), grid[:, 1]], axis=-1)
     if facing == "random":
         key = jax.random.PRNGKey(0) if key is None else key
-        yaw = np.asarray(jax.random.uniform(key, (pairs,), minval=-np.pi, maxval=np.pi))
-    elif facing == "centre":
+        return jax.random.uniform(key, (pairs,), minval=-np.pi, maxval=np.pi), origin.astype(np.float32)
+    if facing == "centre":
         yaw = np.arctan2(-origin[:, 0], -origin[:, 2])
     elif facing == "same":
         yaw = np.zeros(pairs, np.float32)
@@ -210,12 +212,12 @@ def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = Non
 def first_clip_frames(yaw: np.ndarray, origin: np.ndarray) -> rep.CanonicalFrame:
     """Per-unit, per-slot frames ``[U, 4]`` for the first clip under the matching (0,1),(2,3):
     slot 0 is pair 2u, slot 1 pair 2u + 1; unused slots get pair 2u's frame."""
-    pairs = len(yaw)
-    u = pairs // 2
-    y = np.stack([yaw[0::2], yaw[1::2], yaw[0::2], yaw[0::2]], axis=1)
-    o = np.stack([origin[0::2], origin[1::2], origin[0::2], origin[0::2]], axis=1)
-    assert y.shape == (u, 4)
-    return rep.CanonicalFrame(jnp.asarray(y), jnp.asarray(o))
+    yaw, origin = jnp.asarray(yaw, jnp.float32), jnp.asarray(origin, jnp.float32)
+    u = yaw.shape[0] // 2
+    y = jnp.stack([yaw[0::2], yaw[1::2], yaw[0::2], yaw[0::2]], axis=1)
+    o = jnp.stack([origin[0::2], origin[1::2], origin[0::2], origin[0::2]], axis=1)
+    chex.assert_shape(y, (u, 4))
+    return rep.CanonicalFrame(y, o)
 
 
 def place_window(template: jax.Array, yaw, origin) -> jax.Array:
@@ -303,7 +305,8 @@ def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config
 def start_scene(apply, net, key: jax.Array, characters: int, config: SpaceConfig, capacity: int | None = None,
                 spacing: float = 2.5, facing: str = "random") -> tuple[Scene, SceneClips]:
     """A new scene: pairs placed on a grid, each pair's first clip generated with nothing
-    observed (and the cross-group guidance on). -> (scene, the first clip)."""
+    observed (and the cross-group guidance on). -> (scene, the first clip). Pure in ``key``:
+    ``jax.vmap`` it over keys (``characters``, ``capacity``, ``spacing``, ``facing`` static)."""
     scene, _ = empty_scene(characters, config, capacity, spacing)
     k_place, k_gen = jax.random.split(key)
     yaw, origin = placement_frames(characters, scene.real.shape[0], spacing, facing, k_place)

@@ -1,0 +1,223 @@
+"""Batched evaluation of scene methods (SPEC §6): many seeds of one method in one compiled call.
+
+An *episode* is a scene started on the grid (:func:`mcia.interaction.scene.start_scene`) and
+rolled out under a policy for ``clips - 1`` more clips; :func:`episode_metrics` reduces it to
+the paper's numbers. :func:`make_evaluator` returns ``jit(vmap(episode -> metrics))`` over seed
+keys, so the whole batch of seeds of one method is one call (optionally split over a device mesh).
+
+Transition smoothness follows FlowMDM: the per-frame jerk curve (:func:`jerk_curve`) of every
+real character is cut out around every clip seam (``TS_HALF`` jerk entries either side of the
+entry centred on the seam), averaged over all transitions, and TS is the peak of that mean
+curve; AUJ is the sum over the window of ``|mean curve - data mean jerk|``. Seams where a
+character's partner changes are also averaged on their own (``TS_regroup``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcia import representation as rep
+from mcia import sharding
+from mcia.evaluation import motion_metrics as mm
+from mcia.evaluation import scene_metrics as sm
+from mcia.interaction import scene as SC
+from mcia.interaction.space import SpaceConfig
+
+TS_HALF = 15  # jerk entries each side of the seam: a one-second window at 30 fps
+HIST_MAX_M = 8.0
+HIST_BINS = 160
+
+
+class EpisodeMetrics(NamedTuple):
+    """One episode's numbers (a batch of them has a leading seed axis)."""
+
+    hip_distance: jax.Array  # [] metres (SPEC §6 HD)
+    close_share: jax.Array  # [] non-partner (pair, frame) samples under 0.3 m
+    foot_skating: jax.Array  # [] m/frame, mean over real characters
+    jerk_sum: jax.Array  # [2 TS_HALF + 1] sum of seam-centred jerk curves over transitions
+    jerk_count: jax.Array  # [] transitions summed
+    regroup_jerk_sum: jax.Array  # [2 TS_HALF + 1] the same over seams with a partner change
+    regroup_count: jax.Array  # []
+    mean_jerk: jax.Array  # [] mean jerk of every real frame (not only at seams)
+    hist_partner: jax.Array  # [HIST_BINS] hip-distance samples of partners (pairs x frames)
+    hist_other: jax.Array  # [HIST_BINS] of non-partners
+    new_pairs: jax.Array  # [] pairs formed that did not exist in the clip before
+
+
+def seam_windows(curve: jax.Array, seams: jax.Array, half: int = TS_HALF) -> jax.Array:
+    """Jerk curve ``[C, F - 3]`` around seams ``[S]`` (first frame of a new clip) -> ``[S, C, 2 half + 1]``.
+
+    Entry ``f`` of the curve covers frames ``f .. f + 3``; the one centred on the seam between
+    frames ``s - 1`` and ``s`` is ``f = s - 2``. Out-of-range entries are clamped (callers keep
+    ``half`` small enough that they are not used).
+    """
+    chex.assert_rank(curve, 2)
+    offsets = jnp.arange(-half, half + 1)
+    idx = jnp.clip(seams[:, None] - 2 + offsets[None, :], 0, curve.shape[1] - 1)  # [S, 2h+1]
+    return jnp.moveaxis(curve[:, idx], 1, 0)  # [S, C, 2h+1]
+
+
+def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, half: int = TS_HALF) -> EpisodeMetrics:
+    """Metrics of one episode.
+
+    Args:
+      positions: ``[T, C, w, 22, 3]`` world joint positions of each clip's new frames.
+      partner: ``[T, C]`` partner slot during each clip (-1 single).
+      real: ``[C]`` 1 for real characters (imaginary slots are never measured).
+    """
+    chex.assert_rank(positions, 5)
+    t, c, w = positions.shape[:3]
+    chex.assert_shape(partner, (t, c))
+    chex.assert_shape(real, (c,))
+    if 2 * half + 4 > 2 * w or t < 2:
+        raise ValueError(f"episode_metrics: need >= 2 clips of > {half + 2} frames, got {t} clips of {w}")
+    world = jnp.moveaxis(positions, 1, 0).reshape(c, t * w, positions.shape[3], 3)  # [C, F, 22, 3]
+    frame_partner = jnp.repeat(partner, w, axis=0)  # [F, C]
+    r = (real > 0).astype(jnp.float32)
+    curve = mm.jerk_curve(world)  # [C, F - 3]
+    seams = jnp.arange(1, t) * w  # [T - 1]
+    windows = seam_windows(curve, seams, half)  # [T - 1, C, 2h+1]
+    weight = jnp.broadcast_to(r[None, :], (t - 1, c))
+    changed = (partner[1:] != partner[:-1]).astype(jnp.float32) * weight
+    d, is_partner, pair_w = sm.distance_samples(world, frame_partner, r)
+    bins = jnp.linspace(0.0, HIST_MAX_M, HIST_BINS + 1)
+    hist = lambda m: jnp.histogram(jnp.clip(d, 0.0, HIST_MAX_M - 1e-6), bins=bins, weights=m)[0]  # noqa: E731
+    return EpisodeMetrics(
+        hip_distance=sm.hip_distance(world, r),
+        close_share=sm.non_partner_close_share(world, frame_partner, r),
+        foot_skating=jnp.sum(mm.foot_skating(world) * r) / jnp.maximum(jnp.sum(r), 1.0),
+        jerk_sum=jnp.einsum("sc,sck->k", weight, windows),
+        jerk_count=jnp.sum(weight),
+        regroup_jerk_sum=jnp.einsum("sc,sck->k", changed, windows),
+        regroup_count=jnp.sum(changed),
+        mean_jerk=jnp.sum(curve.mean(axis=1) * r) / jnp.maximum(jnp.sum(r), 1.0),
+        hist_partner=hist(pair_w * is_partner),
+        hist_other=hist(pair_w * (1.0 - is_partner)),
+        new_pairs=sm.new_pairs(partner, r).astype(jnp.float32),
+    )
+
+
+class Episode(NamedTuple):
+    positions: jax.Array  # [T, C, w, 22, 3]
+    partner: jax.Array  # [T, C]
+    real: jax.Array  # [C]
+
+
+def run_episode(apply, net, key: jax.Array, characters: int, clips: int, policy, config: SpaceConfig,
+                capacity: int | None = None, spacing: float = 2.5, facing: str = "random",
+                mesh=None) -> Episode:
+    """One episode of ``clips`` clips (the first generated unobserved on the grid). Pure in
+    ``key``; ``policy`` is ``(key, scene) -> actions [U]``."""
+    if clips < 2:
+        raise ValueError(f"an episode needs at least 2 clips (one transition), got {clips}")
+    k_start, k_roll = jax.random.split(key)
+    scene, first = SC.start_scene(apply, net, k_start, characters, config, capacity, spacing, facing)
+    scene, rest = SC.rollout(apply, net, k_roll, scene, clips - 1, policy, config, mesh=mesh)
+    positions = jnp.concatenate([first.positions, rest.positions], axis=0)
+    partner = jnp.concatenate([first.partner, rest.partner], axis=0)
+    return Episode(positions, partner, scene.real)
+
+
+def make_evaluator(apply, characters: int, clips: int, policy, config: SpaceConfig, capacity: int | None = None,
+                   spacing: float = 2.5, facing: str = "random", half: int = TS_HALF, keep_episodes: bool = False,
+                   mesh=None):
+    """``evaluate(net, keys [K]) -> EpisodeMetrics`` with a leading ``[K]`` axis (and the
+    episodes when ``keep_episodes``): one ``jit`` of ``vmap`` over seeds. With a ``mesh`` the
+    seed axis is split over its devices (K must be a multiple of the device count)."""
+
+    def one(net, key):
+        ep = run_episode(apply, net, key, characters, clips, policy, config, capacity, spacing, facing)
+        metrics = episode_metrics(ep.positions, ep.partner, ep.real, half)
+        return (metrics, ep) if keep_episodes else metrics
+
+    batched = jax.vmap(one, in_axes=(None, 0))
+    if mesh is None or sharding.mesh_size(mesh) == 1:
+        return jax.jit(batched)
+
+    def split(net, keys):
+        return sharding.constrain_batch(batched(net, sharding.constrain_batch(keys, mesh)), mesh)
+
+    return jax.jit(split)
+
+
+# ----------------------------------------------------------------------------- summaries
+
+
+def data_mean_jerk(windows: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """The data's mean jerk (the AUJ reference): mean of :func:`jerk_curve` over the real frames
+    of dataset windows ``[M, 2, W, 262]`` (windows with padded frames, ``valid [M, W]``, are
+    left out)."""
+    windows = np.asarray(windows)
+    if valid is not None:
+        windows = windows[np.asarray(valid).min(axis=1) > 0]
+    if len(windows) == 0:
+        raise ValueError("data_mean_jerk: no complete windows")
+    pos = rep.features_to_positions(jnp.asarray(windows))  # [M, 2, W, 22, 3]
+    return float(jnp.mean(mm.jerk_curve(pos)))
+
+
+def summarize(metrics: EpisodeMetrics, data_jerk: float) -> dict:
+    """A Table 1 row's numbers from a batch of episodes (leading seed axis).
+
+    TS is the peak of the mean seam curve over all transitions of all seeds; TS_std the std of
+    the per-seed peaks. HD, the close share and foot skating are means over seeds (HD_std: std).
+    """
+    m = jax.tree_util.tree_map(np.asarray, metrics)
+    k = m.hip_distance.shape[0]
+    mean_curve = m.jerk_sum.sum(axis=0) / max(m.jerk_count.sum(), 1.0)
+    per_seed = m.jerk_sum / np.maximum(m.jerk_count[:, None], 1.0)
+    regroup = m.regroup_count.sum()
+    row = {
+        "TS": float(mean_curve.max()),
+        "TS_std": float(per_seed.max(axis=1).std()),
+        "AUJ": float(np.abs(mean_curve - data_jerk).sum()),
+        "HD": float(m.hip_distance.mean()),
+        "HD_std": float(m.hip_distance.std()),
+        "non_partner_close_share": float(m.close_share.mean()),
+        "foot_skating": float(m.foot_skating.mean()),
+        "TS_regroup": float((m.regroup_jerk_sum.sum(axis=0) / regroup).max()) if regroup > 0 else None,
+        "regroup_transitions": int(regroup),
+        "new_pairs_per_episode": float(m.new_pairs.mean()),
+        "mean_jerk": float(m.mean_jerk.mean()),
+        "data_mean_jerk": float(data_jerk),
+        "seeds": int(k),
+    }
+    return row
+
+
+def seam_curve(metrics: EpisodeMetrics) -> np.ndarray:
+    """The mean seam-centred jerk curve ``[2 TS_HALF + 1]`` over all transitions of all seeds."""
+    return np.asarray(metrics.jerk_sum).sum(axis=0) / max(float(np.asarray(metrics.jerk_count).sum()), 1.0)
+
+
+def hip_histograms(metrics: EpisodeMetrics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """-> (bin edges ``[B + 1]``, partner counts ``[B]``, non-partner counts ``[B]``) over all seeds."""
+    edges = np.linspace(0.0, HIST_MAX_M, HIST_BINS + 1)
+    return edges, np.asarray(metrics.hist_partner).sum(axis=0), np.asarray(metrics.hist_other).sum(axis=0)
+
+
+def count_modes(counts: np.ndarray, edges: np.ndarray, smooth_m: float = 0.15, min_share: float = 0.05) -> int:
+    """Modes of a histogram: local maxima of its Gaussian-smoothed density that hold at least
+    ``min_share`` of the peak height and are separated by a dip below 80 % of the lower one."""
+    width = edges[1] - edges[0]
+    sigma = smooth_m / width
+    x = np.arange(-int(4 * sigma) - 1, int(4 * sigma) + 2)
+    kernel = np.exp(-0.5 * (x / sigma) ** 2)
+    density = np.convolve(counts.astype(np.float64), kernel / kernel.sum(), mode="same")
+    if density.max() <= 0:
+        return 0
+    peaks = [i for i in range(1, len(density) - 1)
+             if density[i] >= density[i - 1] and density[i] > density[i + 1] and density[i] >= min_share * density.max()]
+    modes = []
+    for p in peaks:
+        if modes and density[modes[-1]:p + 1].min() > 0.8 * min(density[modes[-1]], density[p]):
+            if density[p] > density[modes[-1]]:
+                modes[-1] = p
+            continue
+        modes.append(p)
+    return len(modes)

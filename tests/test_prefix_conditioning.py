@@ -26,7 +26,7 @@ def test_sampler_feeds_observed_frames_clean():
     # A denoiser that copies its input's first frame to every frame: with the observed frame fed
     # clean, the unobserved frames end exactly at the observed value; fed noised, they do not.
     def copy_first(x, t, c):
-        return jnp.broadcast_to(x[:, :1], x.shape)
+        return jnp.broadcast_to(x[..., :1, :], x.shape)  # x is [B, 2, F, 262]
 
     observed = jnp.full((2, 6, 262), 0.7)
     mask = jnp.zeros((2, 6, 1)).at[:, :1].set(1.0)

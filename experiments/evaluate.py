@@ -55,7 +55,7 @@ class EvaluateConfig:
     cache_dir: str = "data"
     ddim_steps: int = 8  # as the planner was trained
     guidance_scale: float = 10.0
-    acc_weight: float = 3e-6
+    acc_weight: float = 0.0
     tau: float = 1.0
     spacing: float = 2.5
     seed: int = 0

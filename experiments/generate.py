@@ -45,7 +45,7 @@ class GenerateConfig:
     order: str = "sequential"  # sequential (the paper's) or parallel
     guidance: bool = True
     guidance_scale: float = 10.0
-    acc_weight: float = 3e-6
+    acc_weight: float = 0.0
     tau: float = 1.0
     ddim_steps: int = 20
     video: str = "gif"

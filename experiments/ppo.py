@@ -65,7 +65,7 @@ class MainConfig:
     pair_distance: float = 1.5
     ddim_steps: int = 8
     guidance_scale: float = 10.0
-    acc_weight: float = 3e-6
+    acc_weight: float = 0.0
     tau: float = 1.0
     bank_size: int = 32
     matchings_only: bool = False

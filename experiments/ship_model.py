@@ -33,8 +33,15 @@ class ShipConfig:
 
 def training_command(train_config: dict) -> str:
     """The command line that reproduces a run (non-default flags only)."""
+    def norm(v):
+        return list(v) if isinstance(v, (tuple, list)) else v
+
+    def text(v):
+        return " ".join(str(x) for x in v) if isinstance(v, (tuple, list)) else str(v)
+
     defaults = dataclasses.asdict(TrainConfig())
-    flags = [f"--{k.replace('_', '-')} {v}" for k, v in train_config.items() if defaults.get(k) != v]
+    flags = [f"--{k.replace('_', '-')} {text(v)}" for k, v in train_config.items()
+             if k in defaults and norm(defaults[k]) != norm(v)]
     return " ".join(["python -m experiments.train_diffusion"] + flags)
 
 
@@ -49,7 +56,15 @@ def main(argv: list[str] | None = None) -> dict:
     last = rows[-1]
     vals = [r for r in rows if r["val_loss"]]
     dataset, _, _ = prepare(DatasetConfig(bvh_dir=tc["bvh_dir"], out=tc["data_dir"], window=tc["window"],
-                                          stride=tc["stride"]))
+                                          stride=tc["stride"], classes=tuple(tc.get("classes", DatasetConfig.classes)),
+                                          test_trials=tuple(meta["data"]["test_pairs"])))
+    # A fine-tuned run: record what it started from (that file may be the one overwritten here).
+    base_lines = ""
+    if tc.get("init_from"):
+        base = pretrained.load_model(tc["init_from"]).meta
+        base_cmd = base.get("training_command") or training_command(base.get("train_config", {}))
+        base_lines = (f"\nstarting from the model (`{tc['init_from']}`, {base.get('steps', base.get('step'))} steps) "
+                      f"trained with\n\n    {base_cmd}\n\n{base.get('base_model', '')}")
     seam = SpaceConfig().observed
     sigma2 = data_seam_sigma2(dataset.train, seam)
     record = {
@@ -63,6 +78,8 @@ def main(argv: list[str] | None = None) -> dict:
         "held_out_pairs": meta["data"]["test_pairs"],
         "data_seam_jerk_energy": sigma2,
         "seam_frame": seam,
+        "base_model": base_lines.strip(),
+        "prefix_prob": tc.get("prefix_prob", 0.0),
     }
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -71,12 +88,15 @@ def main(argv: list[str] | None = None) -> dict:
     if size > MAX_BYTES:
         raise ValueError(f"{path}: {size / 1e6:.1f} MB is over the 20 MB a shipped model may have")
     curve = "\n".join(f"| {r['step']} | {float(r['val_loss']):.4f} | {float(r['val_mse']):.4f} |" for r in vals)
-    (out / "TRAINING.md").write_text(f"""# The built-in two-character model (CMU salsa duets)
+    source = meta["data"].get("source", "bvh_pairs")
+    title = ("SBU Kinect fighting: kicking, pushing, punching; research use only, cite Yun et al., "
+             "CVPR Workshops (HAU3D) 2012" if source == "sbu_kinect" else "CMU salsa duets")
+    (out / "TRAINING.md").write_text(f"""# A shipped two-character model ({title})
 
 Trained with
 
     {record['training_command']}
-
+{base_lines}
 (resumable: the same command continues from `runs/.../checkpoint.msgpack`), then shipped with
 
     python -m experiments.ship_model --run {config.run}
@@ -90,6 +110,8 @@ Trained with
 - training time: {record['train_seconds'] / 60:.0f} min on the 2-core CPU
 - parameters stored as float16 ({size / 1e6:.1f} MB); normalisation statistics float32
 - data seam jerk energy (sigma^2 of the planner's r_smooth): {sigma2:.2f}
+- observed-prefix conditioning: {record['prefix_prob']} of the samples had their first
+  {tc.get('prefix_frames', 10)} frames clean in the input (what inpainting with clean observed frames needs)
 
 Validation loss (EMA parameters) over training:
 

@@ -96,7 +96,8 @@ def test_mode_count():
 # ----------------------------------------------------------------------------- batched == loop
 
 H, NEW = 4, 6
-CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=5.0, acc_weight=0.0, sampler=SamplerConfig(num_steps=2))
+CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=5.0, acc_weight=0.0, seam_blend=NEW,
+                    sampler=SamplerConfig(num_steps=2))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
 
 

@@ -37,7 +37,8 @@ REPO = Path(__file__).resolve().parents[1]
 H, NEW = 4, 6
 W = H + NEW
 # Guidance strong enough to dominate the random tiny model's output.
-CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=20.0, acc_weight=0.0, sampler=SamplerConfig(num_steps=2))
+CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=20.0, acc_weight=0.0, seam_blend=NEW,
+                    sampler=SamplerConfig(num_steps=2))
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)
 NO_EXTERNAL = S.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
@@ -358,7 +359,9 @@ def test_virtual_partners_and_fillers_are_no_guidance_targets(template_net, orde
 
 
 def _min_group_distance(windows, a=(0, 1), b=(2, 3)) -> float:
-    hips = world_hips(windows[:, H:])
+    """Closest approach of the two groups at the clip's last frame (seam blending keeps the first
+    generated frames continuous with the observed overlap; guidance separates them by the end)."""
+    hips = world_hips(windows[:, -1:])
     return float(min(np.linalg.norm(hips[i] - hips[j], axis=-1).min() for i in a for j in b))
 
 

@@ -4,6 +4,7 @@ One ``lax.scan`` over the DDIM steps; each step:
 
     x0 = g(x_u, u)                      # predict_x0 (classifier-free guidance if cfg_scale != 1)
     x0 = m ⊙ observed + (1 − m) ⊙ x0    # inpaint: keep the observed frames
+    x0 = align(x0)                      # optional: blend the generated frames onto the observed ones
     x0 = x0 + s · ∇_x0 J(x0)            # guide (gradient w.r.t. x0 only, never through g)
     x_{u−1} = DDIM(x_u, x0, u)
 
@@ -22,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcia import representation as rep
 from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps
 
 # denoise_fn(x [B, 2, F, 262], t [B] int, motion_type [B] int) -> x0 [B, 2, F, 262]
@@ -42,12 +44,19 @@ class SamplerConfig:
     # with observed-prefix conditioning (TrainConfig.prefix_prob > 0) saw them. False is plain
     # replacement inpainting, which leaves a jump at the seam (docs/DECISIONS.md).
     clean_observed: bool = True
+    # Seam blending (frames; 0 = off): after inpainting, each person's generated frames are moved
+    # to continue from its last observed frame — the offset at the seam (root on the ground plane,
+    # and each joint's residual) fades out with a smoothstep over this many frames, so position
+    # and velocity are continuous at the seam. Needs the normalisation stats (``sample(stats=)``).
+    seam_blend: int = 0
 
     def __post_init__(self):
         if self.num_steps < 1:
             raise ValueError(f"SamplerConfig: num_steps must be >= 1, got {self.num_steps}")
         if self.eta < 0.0:
             raise ValueError(f"SamplerConfig: eta must be >= 0, got {self.eta}")
+        if self.seam_blend < 0:
+            raise ValueError(f"SamplerConfig: seam_blend must be >= 0 frames, got {self.seam_blend}")
 
 
 def predict_x0(
@@ -117,6 +126,52 @@ def _check_window(observed: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     return jnp.broadcast_to(jnp.asarray(mask, jnp.float32), observed.shape)
 
 
+def smoothstep_fade(frames: int, start: jnp.ndarray, blend: int) -> jnp.ndarray:
+    """``[frames]`` weights: 1 before ``start``, fading to 0 by a smoothstep (zero slope at both
+    ends) over ``blend`` frames from ``start`` on."""
+    s = jnp.clip((jnp.arange(frames) - start) / max(blend, 1), 0.0, 1.0)
+    return 1.0 - s * s * (3.0 - 2.0 * s)
+
+
+def align_to_observed(x0: jnp.ndarray, observed: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStats,
+                      blend: int) -> jnp.ndarray:
+    """Blend each person's generated frames onto its observed prefix (SamplerConfig.seam_blend).
+
+    x0, observed: normalised ``[2, F, 262]``; mask broadcastable to them, 1 on a prefix of frames
+    per person (a person with none observed is left as it is). The first generated frame is
+    expected where the last two observed frames' velocity takes it: ``2 p[h-1] - p[h-2]``. The offset
+    from there to the generated ``p[h]`` (the whole body, on the ground plane, plus each joint's
+    residual in 3-D) is added to the generated frames with weight ``smoothstep_fade``; velocities
+    get the matching differences, so both stay continuous. -> normalised ``[2, F, 262]``.
+    """
+    f = x0.shape[1]
+    frames = jnp.broadcast_to(mask, x0.shape)[..., 0]  # [2, F]
+    h = jnp.sum(frames > 0, axis=1).astype(jnp.int32)  # [2] observed prefix length
+    x = rep.denormalize(x0, stats)
+    obs = rep.denormalize(observed, stats)
+
+    def one(xp, op, hp):
+        pos = rep.features_to_positions(xp)  # [F, 22, 3]
+        vel = rep.features_to_velocities(xp)
+        last = jnp.maximum(hp - 1, 0)
+        obs_pos = rep.features_to_positions(op)
+        # Constant-velocity extrapolation from the last two observed frames (one frame: no motion).
+        expected = 2.0 * obs_pos[last] - obs_pos[jnp.maximum(hp - 2, 0)]  # [22, 3]
+        offset = expected - pos[jnp.minimum(hp, f - 1)]  # [22, 3]
+        fade = smoothstep_fade(f, hp, blend) * (jnp.arange(f) >= hp)  # [F], 0 on observed frames
+        fade = jnp.where(hp > 0, fade, 0.0)
+        shift = fade[:, None, None] * offset[None]  # [F, 22, 3]
+        new_pos = pos + shift
+        # v[t] = p[t+1] - p[t]: add the change of the shift (the last frame keeps its own velocity).
+        dshift = jnp.concatenate([shift[1:] - shift[:-1], jnp.zeros_like(shift[:1])], axis=0)
+        new_vel = vel + dshift * (jnp.arange(f) >= hp)[:, None, None]
+        out = xp.at[:, rep.POSITIONS].set(new_pos.reshape(f, -1))
+        return out.at[:, rep.VELOCITIES].set(new_vel.reshape(f, -1))
+
+    aligned = jax.vmap(one)(x, obs, h)
+    return rep.normalize(aligned, stats)
+
+
 def sample(
     denoise_fn: DenoiseFn,
     key: jax.Array,
@@ -128,6 +183,7 @@ def sample(
     schedule: Schedule | None = None,
     null_motion_type: int | None = None,
     guidance_precondition: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+    stats: rep.NormStats | None = None,
 ) -> jnp.ndarray:
     """Draw one two-person window by DDIM with inpainting and guidance (Algorithm 1).
 
@@ -143,6 +199,9 @@ def sample(
     motion_type = jnp.asarray(motion_type, jnp.int32)
     chex.assert_rank(motion_type, 0)
     schedule = cosine_schedule() if schedule is None else schedule
+    if config.seam_blend and stats is None:
+        raise ValueError("sample: SamplerConfig.seam_blend needs the normalisation stats (stats=)")
+    align = (lambda x: align_to_observed(x, observed, mask, stats, config.seam_blend)) if config.seam_blend else (lambda x: x)
 
     timesteps = ddim_timesteps(schedule.num_steps, config.num_steps)
     previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
@@ -153,7 +212,7 @@ def sample(
         t, t_prev, k = inputs
         x_in = inpaint(x_t, observed, mask) if config.clean_observed else x_t
         x0 = predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type)
-        x0 = inpaint(x0, observed, mask)
+        x0 = align(inpaint(x0, observed, mask))
         if guidance_fn is not None:
             x0 = guide(x0, guidance_fn, config.guidance_scale, mask, guidance_precondition)
         noise = jax.random.normal(k, x_t.shape, x_t.dtype) if config.eta > 0.0 else None
@@ -161,7 +220,7 @@ def sample(
 
     x_start = jax.random.normal(noise_key, observed.shape, jnp.float32)
     x0, _ = jax.lax.scan(step, x_start, steps)
-    return inpaint(x0, observed, mask)
+    return align(inpaint(x0, observed, mask))
 
 
 def make_denoise_fn(model, params) -> DenoiseFn:

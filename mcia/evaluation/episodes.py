@@ -68,37 +68,48 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
     Args:
       positions: ``[T, C, w, 22, 3]`` world joint positions of each clip's new frames.
       partner: ``[T, C]`` partner slot during each clip (-1 single).
-      real: ``[C]`` 1 for real characters (imaginary slots are never measured).
+      real: ``[C]`` 1 for real characters (imaginary slots are never measured), or ``[T, C]``
+        per clip when characters join during the episode (a seam counts for a character real in
+        both clips around it; a frame for the characters real in its clip).
     """
     chex.assert_rank(positions, 5)
     t, c, w = positions.shape[:3]
     chex.assert_shape(partner, (t, c))
-    chex.assert_shape(real, (c,))
+    if real.shape not in ((c,), (t, c)):
+        raise ValueError(f"episode_metrics: real must be [{c}] or [{t}, {c}], got {real.shape}")
     if 2 * half + 4 > 2 * w or t < 2:
         raise ValueError(f"episode_metrics: need >= 2 clips of > {half + 2} frames, got {t} clips of {w}")
     world = jnp.moveaxis(positions, 1, 0).reshape(c, t * w, positions.shape[3], 3)  # [C, F, 22, 3]
     frame_partner = jnp.repeat(partner, w, axis=0)  # [F, C]
-    r = (real > 0).astype(jnp.float32)
+    r_clip = jnp.broadcast_to((real > 0).astype(jnp.float32), (t, c))  # [T, C]
+    r_frame = jnp.repeat(r_clip, w, axis=0).T  # [C, F]
     curve = mm.jerk_curve(world)  # [C, F - 3]
     seams = jnp.arange(1, t) * w  # [T - 1]
     windows = seam_windows(curve, seams, half)  # [T - 1, C, 2h+1]
-    weight = jnp.broadcast_to(r[None, :], (t - 1, c))
+    weight = r_clip[1:] * r_clip[:-1]  # [T - 1, C]
     changed = (partner[1:] != partner[:-1]).astype(jnp.float32) * weight
-    d, is_partner, pair_w = sm.distance_samples(world, frame_partner, r)
+    d, is_partner, _ = sm.distance_samples(world, frame_partner, jnp.ones((c,)))
+    upper = jnp.triu(jnp.ones((c, c)), k=1)
+    pair_w = upper[:, :, None] * r_frame[:, None, :] * r_frame[None, :, :]  # [C, C, F] real i < j
+    other_w = pair_w * (1.0 - is_partner)
     bins = jnp.linspace(0.0, HIST_MAX_M, HIST_BINS + 1)
     hist = lambda m: jnp.histogram(jnp.clip(d, 0.0, HIST_MAX_M - 1e-6), bins=bins, weights=m)[0]  # noqa: E731
+    frames_real = jnp.sum(r_frame, axis=1)  # [C]
+    skate = mm.foot_skating(world)  # [C] over all frames; weighted by real frames below
+    in_all = (frames_real > 0).astype(jnp.float32)
+    jerk_real = jnp.sum(jnp.pad(curve, ((0, 0), (0, 3))) * r_frame, axis=1) / jnp.maximum(frames_real, 1.0)
     return EpisodeMetrics(
-        hip_distance=sm.hip_distance(world, r),
-        close_share=sm.non_partner_close_share(world, frame_partner, r),
-        foot_skating=jnp.sum(mm.foot_skating(world) * r) / jnp.maximum(jnp.sum(r), 1.0),
+        hip_distance=jnp.sum(d * pair_w) / jnp.maximum(jnp.sum(pair_w), 1.0),
+        close_share=jnp.sum((d < sm.CLOSE_THRESHOLD_M) * other_w) / jnp.maximum(jnp.sum(other_w), 1.0),
+        foot_skating=jnp.sum(skate * in_all) / jnp.maximum(jnp.sum(in_all), 1.0),
         jerk_sum=jnp.einsum("sc,sck->k", weight, windows),
         jerk_count=jnp.sum(weight),
         regroup_jerk_sum=jnp.einsum("sc,sck->k", changed, windows),
         regroup_count=jnp.sum(changed),
-        mean_jerk=jnp.sum(curve.mean(axis=1) * r) / jnp.maximum(jnp.sum(r), 1.0),
+        mean_jerk=jnp.sum(jerk_real * in_all) / jnp.maximum(jnp.sum(in_all), 1.0),
         hist_partner=hist(pair_w * is_partner),
-        hist_other=hist(pair_w * (1.0 - is_partner)),
-        new_pairs=sm.new_pairs(partner, r).astype(jnp.float32),
+        hist_other=hist(other_w),
+        new_pairs=sm.new_pairs(partner, r_clip[-1]).astype(jnp.float32),
     )
 
 

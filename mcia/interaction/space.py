@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mcia import representation as rep
 from mcia.data.skeleton import PELVIS
@@ -44,15 +45,21 @@ class SpaceConfig:
     new: int = 30  # w: generated frames per clip (one second at 30 fps)
     tau: float = 1.0  # social-distance threshold of J_hip, metres (proxemics' personal space)
     hip_weight: float = 1.0  # lambda_hip
-    # lambda_acc (J_acc in (m/s^2)^2). At guidance scale 10: 3e-6 cut the seam jerk energy 3x,
-    # 1e-5 diverges (the quadratic's step is past its stability limit); see docs/DECISIONS.md.
-    acc_weight: float = 3e-6
+    # lambda_acc (J_acc in (m/s^2)^2). Off by default since seam blending (seam_blend) makes the
+    # seam continuous: at 3e-6 its per-joint gradient put a jerk a few frames after each seam
+    # (TS 0.30 vs 0.13 without it, before the hip step was smoothed); see docs/DECISIONS.md.
+    acc_weight: float = 0.0
     seam_frames: int = 5  # frames on each side of the seam that J_acc looks at
     guidance_scale: float = 10.0  # measured: non-partner closeness 7.9 % off, 1.5 % at 3, 0.15 % at 10
     guidance: bool = True  # False: no cross-group guidance at all (the independent baseline)
     order: str = "sequential"  # or "parallel"
     sampler: smp.SamplerConfig = smp.SamplerConfig()
     rigid_guidance: bool = True  # the hip gradient moves the whole body (see rigid_precondition)
+    # Frames over which a clip's generated frames are blended onto its observed ones (0 = off;
+    # SamplerConfig.seam_blend). The trained models reproduce an observed prefix only to ~0.2 m,
+    # so without it every clip seam jumps (docs/DECISIONS.md).
+    seam_blend: int = 30
+    guidance_smooth: float = 4.0  # frames (Gaussian sigma) over which the rigid hip step is smoothed
 
     def __post_init__(self):
         if self.order not in ("sequential", "parallel"):
@@ -168,7 +175,16 @@ def guidance_objective(x0: jax.Array, frame: rep.CanonicalFrame, real: jax.Array
     return objective
 
 
-def rigid_precondition(grad: jax.Array, stats: rep.NormStats) -> jax.Array:
+def temporal_smoothing(frames: int, sigma: float) -> np.ndarray:
+    """``[frames, frames]`` row-normalised Gaussian smoothing over frames (identity if sigma <= 0)."""
+    if sigma <= 0:
+        return np.eye(frames, dtype=np.float32)
+    f = np.arange(frames)
+    k = np.exp(-0.5 * ((f[:, None] - f[None, :]) / sigma) ** 2)
+    return (k / k.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: float = 0.0) -> jax.Array:
     """Turn the gradient on the pelvis's horizontal position into a rigid horizontal step of
     the whole body. grad ``[2, W, 262]`` (normalised) -> step ``[2, W, 262]``.
 
@@ -176,13 +192,18 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats) -> jax.Array:
     prediction mostly pulls a pelvis that left its body back; moving every joint (and the
     velocities, consistently) by the same metres keeps the body whole. The step in metres is
     the pelvis gradient in metres, ``g / std_pelvis``; each joint's normalised entry moves by
-    that over its own std. The other entries keep their raw gradient.
+    that over its own std. The other entries keep their raw gradient. ``smooth_sigma`` (frames)
+    smooths the step over time with a Gaussian (a symmetric positive operator, so still an ascent
+    direction): the frames where a hip comes within tau and those where it does not would
+    otherwise get different steps, a jerk inside the clip.
     """
     std_pos = stats.std[rep.POSITIONS].reshape(22, 3)
     std_vel = stats.std[rep.VELOCITIES].reshape(22, 3)
     g_pos = grad[..., rep.POSITIONS].reshape(grad.shape[:-1] + (22, 3))
     xz = jnp.array([1.0, 0.0, 1.0])
     metres = (g_pos[..., PELVIS, :] / std_pos[PELVIS]) * xz  # [2, W, 3] horizontal step in metres
+    if smooth_sigma > 0:
+        metres = jnp.einsum("fg,pgc->pfc", temporal_smoothing(grad.shape[-2], smooth_sigma), metres)
     pos_step = metres[..., None, :] / std_pos  # every joint, [2, W, 22, 3]
     vel_metres = jnp.concatenate([metres[:, 1:] - metres[:, :-1], jnp.zeros_like(metres[:, :1])], axis=1)
     vel_step = vel_metres[..., None, :] / std_vel
@@ -196,7 +217,7 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats) -> jax.Array:
 
 
 def _precondition(net: Net, config: SpaceConfig):
-    return (lambda g: rigid_precondition(g, net.stats)) if config.rigid_guidance else None
+    return (lambda g: rigid_precondition(g, net.stats, config.guidance_smooth)) if config.rigid_guidance else None
 
 
 def _denoise_fn(apply, net: Net):
@@ -219,10 +240,11 @@ def generate_group(apply, net: Net, key: jax.Array, history: jax.Array, real: ja
     guidance_fn = None
     if config.guidance and (config.hip_weight or config.acc_weight):
         guidance_fn = lambda x0: guidance_objective(x0, frame, real, targets, net, config)  # noqa: E731
-    sampler_config = dataclasses.replace(config.sampler, guidance_scale=config.guidance_scale)
+    sampler_config = dataclasses.replace(config.sampler, guidance_scale=config.guidance_scale,
+                                         seam_blend=config.seam_blend)
     x0 = smp.sample(_denoise_fn(apply, net), key, observed, mask, sampler_config, net.motion_type,
                     guidance_fn=guidance_fn, schedule=net.schedule, null_motion_type=net.null_type,
-                    guidance_precondition=_precondition(net, config))
+                    guidance_precondition=_precondition(net, config), stats=net.stats)
     return rep.features_to_world(rep.denormalize(x0, net.stats), frame)
 
 
@@ -354,15 +376,21 @@ def _parallel(apply, net, keys, members, hist, member_real, valid, frames, exter
     use_guidance = config.guidance and (config.hip_weight or config.acc_weight)
     guide_config = dataclasses.replace(sc, guidance_scale=config.guidance_scale)
 
+    def align(x0):
+        if not config.seam_blend:
+            return x0
+        return jax.vmap(lambda x, o, m: smp.align_to_observed(x, o, m, net.stats, config.seam_blend))(x0, observed, mask)
+
     def step(x_t, inputs):
         t, t_prev, k = inputs
         tt = jnp.full((s_count,), t, jnp.int32)
         types = jnp.full((s_count,), net.motion_type, jnp.int32)
-        x0 = denoise(x_t, tt, types)  # the network batched over groups
+        x_in = jax.vmap(smp.inpaint)(x_t, observed, mask) if sc.clean_observed else x_t
+        x0 = denoise(x_in, tt, types)  # the network batched over groups
         if sc.cfg_scale != 1.0:
-            x0_null = denoise(x_t, tt, jnp.full((s_count,), net.null_type, jnp.int32))
+            x0_null = denoise(x_in, tt, jnp.full((s_count,), net.null_type, jnp.int32))
             x0 = x0_null + sc.cfg_scale * (x0 - x0_null)
-        x0 = jax.vmap(smp.inpaint)(x0, observed, mask)
+        x0 = align(jax.vmap(smp.inpaint)(x0, observed, mask))
         if use_guidance:
             world = jax.vmap(lambda x, y, o: rep.to_world(
                 rep.features_to_positions(rep.denormalize(x, net.stats)), rep.CanonicalFrame(y, o)))(
@@ -387,7 +415,7 @@ def _parallel(apply, net, keys, members, hist, member_real, valid, frames, exter
 
     steps = (jnp.asarray(timesteps), previous, jax.random.split(step_key, sc.num_steps))
     x0, _ = jax.lax.scan(step, x_start, steps)
-    x0 = jax.vmap(smp.inpaint)(x0, observed, mask)
+    x0 = align(jax.vmap(smp.inpaint)(x0, observed, mask))
     windows = jax.vmap(lambda x, y, o: rep.features_to_world(rep.denormalize(x, net.stats), rep.CanonicalFrame(y, o)))(
         x0, slot_frame.yaw, slot_frame.origin)
     return windows * valid[:, None, None, None]

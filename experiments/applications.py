@@ -1,0 +1,237 @@
+"""Table 2 of the paper: extended applications of the coordinatable interaction space.
+
+    python -m experiments.applications [--seeds 8] [--fighting-model PATH] --out DIR
+
+Rows (all driven by the learned planner — the shipped one or ``--planner`` — unchanged):
+
+- ``adding_characters``: a scene starts with 4 characters (capacity 12); a new pair joins after
+  every clip until there are 12. Newcomers stand on free spots of the start grid, their first
+  clip generated unobserved; the planning units are re-formed on the host between clips, so the
+  seeds of this row run one after another (each clip is one compiled call);
+- ``large_scene_32``, ``large_scene_64``: 32 and 64 characters generated at once, all seeds in
+  one jit-compiled, vmapped call;
+- ``transfer_fighting``: the dance-trained planner, unchanged, driving scenes of the second
+  two-character model (SBU Kinect kicking, pushing, punching; research use only, cite Yun et al.
+  2012), 16 characters — when that model is available (``--fighting-model``, default the shipped
+  one); otherwise the table says it is not, and why.
+
+Writes ``table2.md``, ``table2.json`` (``{"rows": [...]}``, the row form of Table 1),
+``adding_characters_keyframes.png`` (paper Fig. 9 style), ``large_scene_64_keyframes.png`` (Fig.
+10 style), ``transfer_fighting_keyframes.png`` (Fig. 8 style), and prints, last, one JSON line
+with the seconds per seed of each row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcia import representation as rep
+from mcia import viz
+from mcia.cli import parse_config, run_main
+from mcia.diffusion import pretrained
+from mcia.evaluation import episodes as EV
+from mcia.interaction import env as E
+from mcia.interaction import scene as SC
+from mcia.interaction.space import net_from_model
+
+from experiments.evaluate import data_jerk_for, fmt, keyframes, policy_for, space_for
+from experiments.generate import partner_groups
+
+DEFAULT_FIGHTING_MODEL = Path(pretrained.DEFAULT_MODEL_PATH).parents[1] / "fighting" / "model.msgpack"
+
+
+@dataclasses.dataclass(frozen=True)
+class ApplicationsConfig:
+    out: str = "out/applications"
+    seeds: int = 8
+    clips: int = 6  # clips per episode, the first included
+    planner: str = "learned"
+    model: str = str(pretrained.DEFAULT_MODEL_PATH)
+    fighting_model: str = str(DEFAULT_FIGHTING_MODEL)
+    rows: tuple[str, ...] = ("adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting")
+    start_characters: int = 4
+    max_characters: int = 12
+    transfer_characters: int = 16
+    data_dir: Optional[str] = None
+    cache_dir: str = "data"
+    ddim_steps: int = 8
+    guidance_scale: float = 10.0
+    acc_weight: float = 0.0
+    tau: float = 1.0
+    spacing: float = 2.5
+    seed: int = 0
+
+    def __post_init__(self):
+        known = {"adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting"}
+        if set(self.rows) - known:
+            raise ValueError(f"--rows: unknown {sorted(set(self.rows) - known)}; known: {sorted(known)}")
+        if self.start_characters % 2 or self.max_characters % 4 or self.max_characters <= self.start_characters:
+            raise ValueError("--start-characters must be even and below --max-characters, a multiple of 4")
+
+
+# ----------------------------------------------------------------------------- adding characters
+
+
+def adding_episode(apply, net, key, config, policy, space, bank, clip_fn):
+    """One episode in which a pair joins after every clip. -> (positions [T, C, w, 22, 3],
+    partner [T, C], real per clip [T, C])."""
+    capacity = config.max_characters
+    k_start, key = jax.random.split(key)
+    scene, first = SC.start_scene(apply, net, k_start, config.start_characters, space, capacity, config.spacing)
+    yaw_grid, origin_grid = SC.placement_frames(capacity, capacity, config.spacing, key=jax.random.fold_in(key, 7))
+    # The start scene centres the grid on its first pairs; newcomers take the next grid spots.
+    shift = origin_grid[: config.start_characters // 2].mean(axis=0)
+    positions, partners, reals = [first.positions[0]], [first.partner[0]], [scene.real]
+    for k in range(1, config.clips):
+        real_now = int(np.asarray(scene.real).sum())
+        if real_now < capacity:
+            pair = real_now // 2
+            kb, key = jax.random.split(key)
+            template = bank[jax.random.randint(kb, (1,), 0, bank.shape[0])]
+            scene = SC.add_characters(scene, 2, template, np.asarray(yaw_grid)[pair:pair + 1],
+                                      np.asarray(origin_grid - shift)[pair:pair + 1])
+        k_pol, k_gen, key = jax.random.split(key, 3)
+        scene, clip = clip_fn(net, k_pol, k_gen, scene)
+        positions.append(clip[0])
+        partners.append(clip[1])
+        reals.append(scene.real)
+    return jnp.stack(positions), jnp.stack(partners), jnp.stack(reals)
+
+
+def run_adding(apply, net, config, policy, space, keys):
+    bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed + 77), 16, space)
+
+    @jax.jit
+    def clip_fn(net, k_pol, k_gen, scene):
+        current = SC.unit_actions(scene.partner, scene.units)
+        chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
+        first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
+        actions = jnp.where(first, current, chosen)
+        scene, new = SC.scene_clip(apply, net, k_gen, scene, actions, space)
+        return scene, (rep.features_to_positions(new), scene.partner)
+
+    metrics_fn = jax.jit(EV.episode_metrics)
+    all_metrics, first_episode = [], None
+    t0 = time.time()
+    for i, k in enumerate(keys):
+        pos, partner, real = adding_episode(apply, net, k, config, policy, space, bank, clip_fn)
+        all_metrics.append(metrics_fn(pos, partner, real))
+        if i == 0:
+            first_episode = (pos, partner, real)
+        print(f"  adding_characters seed {i + 1}/{len(keys)}: {time.time() - t0:.0f} s", flush=True)
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *all_metrics)
+    return stacked, first_episode, time.time() - t0
+
+
+def adding_figure(episode, out: Path) -> Path:
+    pos, partner, real = (np.asarray(x) for x in episode)
+    t, c, w = pos.shape[:3]
+    final = real[-1] > 0
+    world = np.moveaxis(pos, 1, 0).reshape(c, t * w, 22, 3)[final]
+    groups = partner_groups(partner[:, final], w)
+    joined = np.nonzero(final & (real[1] > 0) & ~(real[0] > 0))[0]
+    seam = w  # the first newcomers appear in clip 1
+    frames = [seam, seam + 8, seam + 16, seam + 24, seam + 36, seam + 48]
+    frames = [f for f in frames if f < world.shape[1]]
+    highlight = np.isin(np.nonzero(final)[0], joined)
+    return viz.keyframe_figure(world, out, frames, highlight=highlight,
+                               title="adding characters: a new pair (coloured) joins the scene")
+
+
+# ----------------------------------------------------------------------------- table
+
+
+def table_markdown(rows: list[dict], notes: list[str]) -> str:
+    lines = ["# Table 2: extended applications", "",
+             "| application | N | TS ↓ | AUJ ↓ | HD (m) ↑ | non-partner < 0.3 m | foot skating (m/frame) | seeds |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r.get("unavailable"):
+            lines.append(f"| {r['method']} | {r['characters']} | not available: {r['unavailable']} | | | | | |")
+            continue
+        lines.append(f"| {r['method']} | {r['characters']} | {fmt(r['TS'], r['TS_std'])} | {fmt(r['AUJ'])} | "
+                     f"{fmt(r['HD'], r['HD_std'])} | {100 * r['non_partner_close_share']:.3f} % | "
+                     f"{fmt(r['foot_skating'], digits=4)} | {r['seeds']} |")
+    return "\n".join(lines + [""] + notes) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(ApplicationsConfig, argv, description=__doc__)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = pretrained.load_model(config.model)
+    apply, net = net_from_model(model)
+    data_jerk, _ = data_jerk_for(model, config.data_dir, config.cache_dir)
+    policy = policy_for("learned_planner", config.planner)
+    space = space_for("learned_planner", config)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
+    rows, timing, notes = [], {}, []
+
+    def batched_row(name, apply_, net_, n, jerk, figure):
+        evaluate = EV.make_evaluator(apply_, n, config.clips, policy, space, spacing=config.spacing,
+                                     keep_episodes=True)
+        t0 = time.time()
+        compiled = evaluate.lower(net_, keys).compile()
+        compile_s = time.time() - t0
+        t0 = time.time()
+        metrics, episodes = jax.block_until_ready(compiled(net_, keys))
+        run_s = time.time() - t0
+        row = {"method": name, "characters": n, **EV.summarize(metrics, jerk), "compile_s": round(compile_s, 1)}
+        keyframes(episodes, name.replace("_", " "), out / figure)
+        timing[name] = round(run_s / config.seeds, 3)
+        return row
+
+    for name in config.rows:
+        t0 = time.time()
+        if name == "adding_characters":
+            metrics, episode, run_s = run_adding(apply, net, config, policy, space, keys)
+            rows.append({"method": name, "characters": config.max_characters,
+                         "start_characters": config.start_characters, **EV.summarize(metrics, data_jerk)})
+            adding_figure(episode, out / "adding_characters_keyframes.png")
+            timing[name] = round(run_s / config.seeds, 3)
+        elif name.startswith("large_scene_"):
+            n = int(name.rsplit("_", 1)[1])
+            rows.append(batched_row(name, apply, net, n, data_jerk, f"{name}_keyframes.png"))
+        elif name == "transfer_fighting":
+            path = Path(config.fighting_model)
+            if not path.is_file():
+                rows.append({"method": name, "characters": config.transfer_characters,
+                             "unavailable": f"no fighting model at {path} (train one: see mcia/assets/fighting/TRAINING.md)"})
+                continue
+            fighting = pretrained.load_model(path)
+            f_apply, f_net = net_from_model(fighting)
+            f_jerk, f_data = data_jerk_for(fighting, None, config.cache_dir)
+            row = batched_row(name, f_apply, f_net, config.transfer_characters, f_jerk, f"{name}_keyframes.png")
+            row["model"] = str(path)
+            row["motion_type"] = fighting.motion_types[0]
+            rows.append(row)
+            notes.append(f"transfer_fighting: the salsa-trained planner unchanged on `{path.name}` "
+                         f"({fighting.motion_types[0]}); AUJ against the SBU held-out mean jerk {f_jerk:.4f}. "
+                         "SBU Kinect data: research use only, cite Yun et al., CVPR Workshops (HAU3D) 2012.")
+        r = rows[-1]
+        if not r.get("unavailable"):
+            print(f"{name:18s} N={r['characters']:3d}: TS {r['TS']:.4f} AUJ {r['AUJ']:.3f} HD {r['HD']:.3f} ± "
+                  f"{r['HD_std']:.3f} close {100 * r['non_partner_close_share']:.3f} % ({time.time() - t0:.0f} s)",
+                  flush=True)
+    notes = [f"Seeds {config.seeds}, {config.clips} clips an episode, {config.ddim_steps} DDIM steps, the learned "
+             f"planner (`{config.planner}`); dance rows against the salsa data's mean jerk {data_jerk:.4f}. "
+             f"adding_characters: {config.start_characters} characters at the start, a pair joins after every clip up "
+             f"to {config.max_characters} (metrics over the frames each character is in the scene)."] + notes
+    (out / "table2.md").write_text(table_markdown(rows, notes))
+    (out / "table2.json").write_text(json.dumps({"rows": rows, "config": dataclasses.asdict(config)}, indent=2))
+    print((out / "table2.md").read_text())
+    summary = {"seconds_per_seed": timing, "seeds": config.seeds, "out": str(out)}
+    print(json.dumps(summary))
+    return {"rows": rows, **summary}
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -369,8 +369,10 @@ def _min_group_distance(windows, a=(0, 1), b=(2, 3)) -> float:
 def test_guidance_separates_overlapping_groups(net, order):
     a, b = ([0, 0, 0], 0.0), ([0, 0, 0.8], np.pi)
     history = unit_history(a, b, a, b)  # pair (2, 3) stands exactly on pair (0, 1)
-    guided_fn = clip_fn(tiny_apply, _order(order))
-    free_fn = clip_fn(tiny_apply, _order(order, guidance=False))
+    # No temporal smoothing of the hip step here: the random tiny model's hips scatter from frame
+    # to frame, so their per-frame gradients point every way and averaging them cancels.
+    guided_fn = clip_fn(tiny_apply, dataclasses.replace(_order(order), guidance_smooth=0.0))
+    free_fn = clip_fn(tiny_apply, dataclasses.replace(_order(order, guidance=False), guidance_smooth=0.0))
     gains = []
     for seed in range(6):  # the random model scatters hips; a gradient step is no guarantee per key
         key = jax.random.PRNGKey(seed)
@@ -635,3 +637,15 @@ def test_generate_writes_real_characters_only(tmp_path, capsys):
         assert z["positions"].shape == (3, 30, NUM_JOINTS, 3) and np.all(np.isfinite(z["positions"]))
         np.testing.assert_array_equal(z["partner"], [[1, 0, -1]])  # 2's partner slot is a filler
     assert sorted(p.name for p in out.glob("*.bvh")) == [f"character_{i:03d}.bvh" for i in range(3)]
+
+
+def test_smoothed_rigid_step_is_an_ascent_direction_and_spares_observed_frames():
+    g = jax.random.normal(jax.random.PRNGKey(0), (2, W, rep.FEATURE_DIM))
+    stats = rep.NormStats(jnp.zeros(rep.FEATURE_DIM), jnp.ones(rep.FEATURE_DIM) * 0.5)
+    for sigma in (0.0, 2.0, 4.0):
+        step = S.rigid_precondition(g, stats, sigma, smooth_start=H)
+        assert float(jnp.sum(step * g)) > 0.0  # still ascends J
+    smooth = np.asarray(S.temporal_smoothing(W, 3.0, H))
+    np.testing.assert_allclose(smooth[:H], np.eye(W)[:H])  # observed frames untouched
+    np.testing.assert_allclose(smooth.sum(axis=1), 1.0, rtol=1e-6)
+    assert np.all(np.linalg.eigvalsh(0.5 * (smooth[H:, H:] + smooth[H:, H:].T)) > -1e-6)

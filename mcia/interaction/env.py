@@ -191,17 +191,21 @@ def generate_bank(apply, net: Net, key: jax.Array, size: int, config: SpaceConfi
     return draw(jax.random.split(key, size))
 
 
-def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Array, episodes: int = 16) -> float:
+def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Array, episodes: int = 32) -> float:
     """``sigma^2`` of r_smooth from the model itself: the median seam energy ``D`` of a clip
-    in which every unit keeps its partners, over ``episodes`` reset scenes.
+    after a uniformly random re-grouping, over ``episodes`` reset scenes.
 
-    Generated seams are far rougher than mocap's (the data's D is two orders of magnitude
-    lower), so a data-scaled sigma^2 would make r_smooth vanish for every action; scaled to
-    the model's own continuation it scores a plain continuation ``exp(-1)`` and a rougher
-    re-grouping less, which is the comparison the planner has to make.
+    Scaled to the model's own re-groupings, a typical re-grouping scores ``exp(-1)``, a smoother
+    one more and a rougher one less, which is the comparison the planner has to make. (Scaled to
+    plain continuations, as first done, every re-grouping scored about 0 once the seams were
+    blended — keep-partner seams became smoother than the data's — and r_smooth stopped telling
+    re-groupings apart; docs/DECISIONS.md.)
     """
-    keys = jax.random.split(key, episodes)
+    k_reset, k_act = jax.random.split(key)
+    keys = jax.random.split(k_reset, episodes)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    _, _, _, _, info = step(keys, state, state.action, params)
+    n = G.NUM_MATCHINGS if params.matchings_only else G.NUM_ACTIONS
+    actions = jax.random.randint(k_act, (episodes,), 0, n)
+    _, _, _, _, info = step(keys, state, actions, params)
     return float(jnp.median(info["seam_jerk"]))

@@ -175,16 +175,21 @@ def guidance_objective(x0: jax.Array, frame: rep.CanonicalFrame, real: jax.Array
     return objective
 
 
-def temporal_smoothing(frames: int, sigma: float) -> np.ndarray:
-    """``[frames, frames]`` row-normalised Gaussian smoothing over frames (identity if sigma <= 0)."""
-    if sigma <= 0:
-        return np.eye(frames, dtype=np.float32)
-    f = np.arange(frames)
+def temporal_smoothing(frames: int, sigma: float, start: int = 0) -> np.ndarray:
+    """``[frames, frames]`` row-normalised Gaussian smoothing among frames ``start..`` (the
+    generated ones; earlier frames are left alone, so no step leaks into the observed frames,
+    where it would be masked away); the identity if ``sigma <= 0``."""
+    out = np.eye(frames, dtype=np.float32)
+    if sigma <= 0 or start >= frames:
+        return out
+    f = np.arange(frames - start)
     k = np.exp(-0.5 * ((f[:, None] - f[None, :]) / sigma) ** 2)
-    return (k / k.sum(axis=1, keepdims=True)).astype(np.float32)
+    out[start:, start:] = k / k.sum(axis=1, keepdims=True)
+    return out
 
 
-def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: float = 0.0) -> jax.Array:
+def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: float = 0.0,
+                       smooth_start: int = 0) -> jax.Array:
     """Turn the gradient on the pelvis's horizontal position into a rigid horizontal step of
     the whole body. grad ``[2, W, 262]`` (normalised) -> step ``[2, W, 262]``.
 
@@ -203,7 +208,7 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: floa
     xz = jnp.array([1.0, 0.0, 1.0])
     metres = (g_pos[..., PELVIS, :] / std_pos[PELVIS]) * xz  # [2, W, 3] horizontal step in metres
     if smooth_sigma > 0:
-        metres = jnp.einsum("fg,pgc->pfc", temporal_smoothing(grad.shape[-2], smooth_sigma), metres)
+        metres = jnp.einsum("fg,pgc->pfc", temporal_smoothing(grad.shape[-2], smooth_sigma, smooth_start), metres)
     pos_step = metres[..., None, :] / std_pos  # every joint, [2, W, 22, 3]
     vel_metres = jnp.concatenate([metres[:, 1:] - metres[:, :-1], jnp.zeros_like(metres[:, :1])], axis=1)
     vel_step = vel_metres[..., None, :] / std_vel
@@ -217,7 +222,8 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: floa
 
 
 def _precondition(net: Net, config: SpaceConfig):
-    return (lambda g: rigid_precondition(g, net.stats, config.guidance_smooth)) if config.rigid_guidance else None
+    return ((lambda g: rigid_precondition(g, net.stats, config.guidance_smooth, config.observed))
+            if config.rigid_guidance else None)
 
 
 def _denoise_fn(apply, net: Net):

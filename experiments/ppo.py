@@ -5,7 +5,8 @@
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
 checkpoint after every chunk of updates (run the same command again to resume), the planner
 (``planner.msgpack``), ``learning_curve.csv`` and ``.png``, and prints, last, one JSON line with
-``learned_return``, ``random_return``, ``keep_partners_return`` (mean and ``*_stderr`` over
+``learned_return`` (greedy planner), ``learned_sampled_return`` (planner sampled), ``random_return``,
+``keep_partners_return`` (mean and ``*_stderr`` over
 ``eval_episodes`` episodes on seeds never used in training), ``train_seconds`` and
 ``compile_seconds``.
 
@@ -202,7 +203,8 @@ def main(argv: list[str] | None = None) -> dict:
         n_actions = G.NUM_MATCHINGS if config.matchings_only else G.NUM_ACTIONS
         return jax.lax.switch(index, [lambda: pi.mode().astype(jnp.int32),
                                       lambda: jax.random.randint(key, (), 0, n_actions),
-                                      lambda: keep_action(obs)])
+                                      lambda: keep_action(obs),
+                                      lambda: pi.sample(seed=key).astype(jnp.int32)])
 
     @jax.jit
     def evaluate(index, key):
@@ -212,7 +214,7 @@ def main(argv: list[str] | None = None) -> dict:
     eval_key = jax.random.PRNGKey(config.seed + EVAL_SEED_OFFSET)
     result = {}
     t_eval = time.time()
-    for index, name in enumerate(("learned", "random", "keep_partners")):
+    for index, name in enumerate(("learned", "random", "keep_partners", "learned_sampled")):
         returns = np.asarray(evaluate(index, eval_key))
         result[f"{name}_return"] = float(returns.mean())
         result[f"{name}_return_stderr"] = float(returns.std(ddof=1) / np.sqrt(len(returns)))

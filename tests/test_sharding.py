@@ -170,6 +170,13 @@ def test_seed_batch_via_shard_batch(forced):
     assert "size 6, not divisible by the device count 4" in g["indivisible_error"]
 
 
+def test_evaluation_sharded_equals_single_device(forced):
+    e = forced["evaluation"]
+    # Split over the devices; seeds are independent, so the program needs no collective at all.
+    assert e["out_devices"] == FORCED, e
+    assert e["max_abs_diff"] < 1e-4 * max(1.0, e["scale"]), e
+
+
 # --------------------------------------------------------------------------- the subprocess
 
 
@@ -309,6 +316,20 @@ def _forced_checks() -> dict:
         "out_devices": len(sharded.devices()), "shard_shapes": [list(s.data.shape) for s in sharded.addressable_shards],
         "axis1_spec": list(sharding.shard_batch(jnp.zeros((3, 8)), mesh, axis=1).sharding.spec),
         "indivisible_error": _error(lambda: sharding.shard_batch({"seeds": jnp.zeros((6, 2))}, mesh)),
+    }
+
+    # (d) the batched evaluation (experiments.evaluate): 4 seeds of 8-character episodes.
+    from mcia.evaluation import episodes as EV
+
+    eval_cfg = S.SpaceConfig(observed=h, new=new, seam_blend=new, sampler=SamplerConfig(num_steps=2))
+    seeds = jax.random.split(jax.random.PRNGKey(7), 4)
+    evals = [EV.make_evaluator(apply, 8, 2, SC.random_policy, eval_cfg, half=2, mesh=m) for m in (None, mesh)]
+    plain_m, sharded_m = evals[0](net, seeds), evals[1](net, seeds)
+    out["evaluation"] = {
+        "max_abs_diff": _max_diff(plain_m, sharded_m, relative=False),
+        "scale": float(np.abs(np.asarray(plain_m.hip_distance)).max()),
+        "out_devices": len(sharded_m.hip_distance.devices()),
+        "collectives": _has_collectives(evals[1].lower(net, seeds).compile()),
     }
     return out
 

@@ -52,12 +52,12 @@ class MainConfig:
     # PPO
     num_envs: int = 8
     num_steps: int = 6
-    num_updates: int = 24
+    num_updates: int = 40
     update_epochs: int = 4
     num_minibatches: int = 2
-    lr: float = 1e-3
+    lr: float = 3e-3
     gamma: float = 0.9
-    ent_coef: float = 0.01
+    ent_coef: float = 0.003
     hidden: int = 64
     chunk: int = 2  # updates per compiled call (progress and checkpoints in between)
     # environment

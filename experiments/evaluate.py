@@ -6,7 +6,9 @@ Each method runs ``seeds`` episodes per scene size; the episodes of one (method,
 jit-compiled call, ``vmap`` over seed keys (the same keys for every method). Methods (SPEC §6):
 
 - ``independent_pairs``: InterGen as is — each pair continues with its partner, no cross-group
-  guidance, no re-grouping;
+  guidance, no re-grouping — started on the same grid as the other methods;
+- ``independent_pairs_origin``: the same, but every pair generated in its own canonical frame at
+  the origin, as a two-character model places it when it knows nothing of the others;
 - ``random_planning``: the coordinatable space (guidance on) with uniformly random re-groupings;
 - ``learned_planner``: the coordinatable space driven by the planner (the shipped one, or ``--planner``).
 
@@ -37,9 +39,9 @@ from mcia.evaluation import episodes as EV
 from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig, net_from_model
 
-METHODS = ("independent_pairs", "random_planning", "learned_planner")
-LABELS = {"independent_pairs": "independent pairs", "random_planning": "random planning",
-          "learned_planner": "learned planner"}
+METHODS = ("independent_pairs", "independent_pairs_origin", "random_planning", "learned_planner")
+LABELS = {"independent_pairs": "independent pairs", "independent_pairs_origin": "independent pairs (at the origin)",
+          "random_planning": "random planning", "learned_planner": "learned planner"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,11 +74,16 @@ class EvaluateConfig:
 
 def space_for(method: str, config) -> SpaceConfig:
     return SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale, acc_weight=config.acc_weight,
-                       guidance=method != "independent_pairs", sampler=SamplerConfig(num_steps=config.ddim_steps))
+                       guidance=not method.startswith("independent_pairs"),
+                       sampler=SamplerConfig(num_steps=config.ddim_steps))
+
+
+def spacing_for(method: str, config) -> float:
+    return 0.0 if method == "independent_pairs_origin" else config.spacing
 
 
 def policy_for(method: str, planner: str):
-    if method == "independent_pairs":
+    if method.startswith("independent_pairs"):
         return SC.keep_policy
     if method == "random_planning":
         return SC.random_policy
@@ -103,7 +110,7 @@ def data_jerk_for(model, data_dir: str | None, cache_dir: str) -> tuple[float, s
 def run_method(apply, net, method: str, characters: int, config, policy, keys, mesh, keep_episodes=False):
     """Compile and run one (method, size) batch. -> (metrics [K], episodes or None, compile s, run s)."""
     evaluate = EV.make_evaluator(apply, characters, config.clips, policy, space_for(method, config),
-                                 spacing=config.spacing, keep_episodes=keep_episodes, mesh=mesh)
+                                 spacing=spacing_for(method, config), keep_episodes=keep_episodes, mesh=mesh)
     t0 = time.time()
     compiled = evaluate.lower(net, keys).compile()
     compile_s = time.time() - t0
@@ -138,7 +145,8 @@ def claims(rows: list[dict], modes: dict) -> list[str]:
     out = []
     by = {(r["method"], r["characters"]): r for r in rows}
     for n in sorted({r["characters"] for r in rows}):
-        ind, rnd, lrn = (by.get((m, n)) for m in METHODS)
+        ind, rnd, lrn = (by.get((m, n)) for m in ("independent_pairs", "random_planning", "learned_planner"))
+        origin = by.get(("independent_pairs_origin", n))
         if rnd and lrn:
             ok = lrn["TS"] < rnd["TS"]
             out.append(f"- N={n}: learned planner TS {lrn['TS']:.3f} {'<' if ok else '>='} random planning "
@@ -151,6 +159,11 @@ def claims(rows: list[dict], modes: dict) -> list[str]:
                            f"pairs {ind['HD']:.3f} ({'holds' if ok else 'does not hold'}); non-partner close share "
                            f"{100 * other['non_partner_close_share']:.3f} % vs {100 * ind['non_partner_close_share']:.3f} % "
                            f"({'fewer' if fewer else 'not fewer'}).")
+        for other in (rnd, lrn):
+            if origin and other:
+                out.append(f"- N={n}: {other['method']} HD {other['HD']:.3f} vs independent pairs at the origin "
+                           f"{origin['HD']:.3f}; non-partner close share {100 * other['non_partner_close_share']:.3f} % "
+                           f"vs {100 * origin['non_partner_close_share']:.3f} %.")
     for (method, n), k in sorted(modes.items()):
         out.append(f"- N={n}: {method} hip-distance density has {k} mode(s)"
                    + (" (the paper's two: partners, others)." if method == "learned_planner" and k >= 2 else "."))

@@ -457,21 +457,9 @@ def plot_densities(series: Mapping[str, np.ndarray], path, xlabel: str = "hip di
             raise ValueError(f"series {name!r} holds no finite values")
         arrays[name] = values
     edges = np.histogram_bin_edges(np.concatenate(list(arrays.values())), bins=bins)
-    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=120)
-    for i, (name, values) in enumerate(arrays.items()):
-        density, _ = np.histogram(values, bins=edges, density=True)
-        color = PALETTE[(i + 3) % len(PALETTE)]  # blue first
-        ax.stairs(density, edges, label=f"{name} (n={values.size})", color=color, linewidth=1.6)
-        ax.stairs(density, edges, color=color, alpha=0.15, fill=True)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("density")
-    ax.legend(frameon=False)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    binned = {f"{name} (n={values.size})": (edges, np.histogram(values, bins=edges)[0])
+              for name, values in arrays.items()}
+    return plot_binned_densities(binned, path, xlabel=xlabel)
 
 
 def plot_binned_densities(series: Mapping[str, tuple[np.ndarray, np.ndarray]], path,
@@ -489,9 +477,9 @@ def plot_binned_densities(series: Mapping[str, tuple[np.ndarray, np.ndarray]], p
         if not np.isfinite(total) or total <= 0:
             raise ValueError(f"series {name!r} holds no samples")
         density = counts / (total * np.diff(edges))
-        color = PALETTE[(i + 3) % len(PALETTE)]
+        color = PALETTE[(i + 3) % len(PALETTE)]  # blue first
         ax.stairs(density, edges, label=name, color=color, linewidth=1.6)
-        ax.stairs(density, edges, color=color, alpha=0.12, fill=True)
+        ax.stairs(density, edges, color=color, alpha=0.15, fill=True)
     if xmax is not None:
         ax.set_xlim(0, xmax)
     ax.set_xlabel(xlabel)

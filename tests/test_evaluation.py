@@ -145,3 +145,25 @@ def test_episode_needs_a_transition():
     net = S.make_net(jnp.asarray(_template_pair()), STATS01, 0, 1)
     with pytest.raises(ValueError, match="at least 2 clips"):
         EV.run_episode(_noisy_template_apply, net, jax.random.PRNGKey(0), 4, 1, SC.keep_policy, CFG)
+
+
+def test_entry_point_configs_refuse_bad_values_and_claims_read_the_rows():
+    from experiments import applications, evaluate
+
+    with pytest.raises(ValueError, match="unknown"):
+        evaluate.EvaluateConfig(methods=("bogus",))
+    with pytest.raises(ValueError, match="--seeds"):
+        evaluate.EvaluateConfig(seeds=0)
+    with pytest.raises(ValueError, match="unknown"):
+        applications.ApplicationsConfig(rows=("large_scene_7",))
+    rows = [
+        {"method": "independent_pairs", "characters": 4, "TS": 0.02, "HD": 0.5, "non_partner_close_share": 0.2},
+        {"method": "random_planning", "characters": 4, "TS": 0.05, "HD": 1.5, "non_partner_close_share": 0.01},
+        {"method": "learned_planner", "characters": 4, "TS": 0.03, "HD": 1.6, "non_partner_close_share": 0.0},
+    ]
+    text = "\n".join(evaluate.claims(rows, {("learned_planner", 4): 2}))
+    assert "TS 0.030 < random planning 0.050 — claim holds" in text
+    assert "learned_planner HD 1.600 > independent pairs 0.500 (holds)" in text
+    assert "2 mode(s) (the paper's two" in text
+    rows[2]["TS"] = 0.06
+    assert "claim does not hold" in "\n".join(evaluate.claims(rows, {}))

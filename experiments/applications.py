@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcia import representation as rep
 from mcia import viz
 from mcia.cli import parse_config, run_main
 from mcia.diffusion import pretrained
@@ -42,7 +41,7 @@ from mcia.interaction import env as E
 from mcia.interaction import scene as SC
 from mcia.interaction.space import net_from_model
 
-from experiments.evaluate import data_jerk_for, fmt, keyframes, policy_for, space_for
+from experiments.evaluate import data_jerk_for, fmt, keyframes, policy_for, run_method, space_for
 from experiments.generate import partner_groups
 
 DEFAULT_FIGHTING_MODEL = Path(pretrained.DEFAULT_MODEL_PATH).parents[1] / "fighting" / "model.msgpack"
@@ -80,7 +79,7 @@ class ApplicationsConfig:
 # ----------------------------------------------------------------------------- adding characters
 
 
-def adding_episode(apply, net, key, config, policy, space, bank, clip_fn):
+def adding_episode(apply, net, key, config, space, bank, clip_fn):
     """One episode in which a pair joins after every clip. -> (positions [T, C, w, 22, 3],
     partner [T, C], real per clip [T, C])."""
     capacity = config.max_characters
@@ -98,31 +97,24 @@ def adding_episode(apply, net, key, config, policy, space, bank, clip_fn):
             template = bank[jax.random.randint(kb, (1,), 0, bank.shape[0])]
             scene = SC.add_characters(scene, 2, template, np.asarray(yaw_grid)[pair:pair + 1],
                                       np.asarray(origin_grid - shift)[pair:pair + 1])
-        k_pol, k_gen, key = jax.random.split(key, 3)
-        scene, clip = clip_fn(net, k_pol, k_gen, scene)
-        positions.append(clip[0])
-        partners.append(clip[1])
+        k_clip, key = jax.random.split(key)
+        scene, clip = clip_fn(net, k_clip, scene)
+        positions.append(clip.positions[0])
+        partners.append(clip.partner[0])
         reals.append(scene.real)
     return jnp.stack(positions), jnp.stack(partners), jnp.stack(reals)
 
 
 def run_adding(apply, net, config, policy, space, keys):
+    """The adding_characters row: seeds one after another (units are re-formed on the host);
+    each clip is a one-clip ``rollout``, compiled once (the capacity fixes every shape)."""
     bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed + 77), 16, space)
-
-    @jax.jit
-    def clip_fn(net, k_pol, k_gen, scene):
-        current = SC.unit_actions(scene.partner, scene.units)
-        chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
-        first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
-        actions = jnp.where(first, current, chosen)
-        scene, new = SC.scene_clip(apply, net, k_gen, scene, actions, space)
-        return scene, (rep.features_to_positions(new), scene.partner)
-
+    clip_fn = jax.jit(lambda n, k, s: SC.rollout(apply, n, k, s, 1, policy, space))
     metrics_fn = jax.jit(EV.episode_metrics)
     all_metrics, first_episode = [], None
     t0 = time.time()
     for i, k in enumerate(keys):
-        pos, partner, real = adding_episode(apply, net, k, config, policy, space, bank, clip_fn)
+        pos, partner, real = adding_episode(apply, net, k, config, space, bank, clip_fn)
         all_metrics.append(metrics_fn(pos, partner, real))
         if i == 0:
             first_episode = (pos, partner, real)
@@ -176,14 +168,8 @@ def main(argv: list[str] | None = None) -> dict:
     rows, timing, notes = [], {}, []
 
     def batched_row(name, apply_, net_, n, jerk, figure):
-        evaluate = EV.make_evaluator(apply_, n, config.clips, policy, space, spacing=config.spacing,
-                                     keep_episodes=True)
-        t0 = time.time()
-        compiled = evaluate.lower(net_, keys).compile()
-        compile_s = time.time() - t0
-        t0 = time.time()
-        metrics, episodes = jax.block_until_ready(compiled(net_, keys))
-        run_s = time.time() - t0
+        metrics, episodes, compile_s, run_s = run_method(apply_, net_, "learned_planner", n, config, policy, keys,
+                                                         None, keep_episodes=True)
         row = {"method": name, "characters": n, **EV.summarize(metrics, jerk), "compile_s": round(compile_s, 1)}
         keyframes(episodes, name.replace("_", " "), out / figure)
         timing[name] = round(run_s / config.seeds, 3)

@@ -223,14 +223,15 @@ def build_dataset(
 
 def cache_key(config: DatasetConfig, source_digests: dict) -> str:
     """Digest of everything the cached arrays depend on."""
+    sbu_layout = sbu.is_sbu_layout(config.bvh_dir)
     payload = json.dumps(
         {
             "sources": source_digests,
             "window": config.window,
             "stride": config.stride,
             "test": sorted(config.resolved_test_trials()),
-            "classes": sorted(config.classes) if sbu.is_sbu_layout(config.bvh_dir) else None,
-            "min_frames": config.min_frames if sbu.is_sbu_layout(config.bvh_dir) else None,
+            "classes": sorted(config.classes) if sbu_layout else None,
+            "min_frames": config.min_frames if sbu_layout else None,
             "version": CACHE_VERSION,
         },
         sort_keys=True,

@@ -88,9 +88,7 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
     windows = seam_windows(curve, seams, half)  # [T - 1, C, 2h+1]
     weight = r_clip[1:] * r_clip[:-1]  # [T - 1, C]
     changed = (partner[1:] != partner[:-1]).astype(jnp.float32) * weight
-    d, is_partner, _ = sm.distance_samples(world, frame_partner, jnp.ones((c,)))
-    upper = jnp.triu(jnp.ones((c, c)), k=1)
-    pair_w = upper[:, :, None] * r_frame[:, None, :] * r_frame[None, :, :]  # [C, C, F] real i < j
+    d, is_partner, pair_w = sm.distance_samples(world, frame_partner, r_frame.T)  # [C, C, F] each
     other_w = pair_w * (1.0 - is_partner)
     bins = jnp.linspace(0.0, HIST_MAX_M, HIST_BINS + 1)
     hist = lambda m: jnp.histogram(jnp.clip(d, 0.0, HIST_MAX_M - 1e-6), bins=bins, weights=m)[0]  # noqa: E731
@@ -99,8 +97,8 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
     in_all = (frames_real > 0).astype(jnp.float32)
     jerk_real = jnp.sum(jnp.pad(curve, ((0, 0), (0, 3))) * r_frame, axis=1) / jnp.maximum(frames_real, 1.0)
     return EpisodeMetrics(
-        hip_distance=jnp.sum(d * pair_w) / jnp.maximum(jnp.sum(pair_w), 1.0),
-        close_share=jnp.sum((d < sm.CLOSE_THRESHOLD_M) * other_w) / jnp.maximum(jnp.sum(other_w), 1.0),
+        hip_distance=sm.hip_distance(world, r_frame.T),
+        close_share=sm.non_partner_close_share(world, frame_partner, r_frame.T),
         foot_skating=jnp.sum(skate * in_all) / jnp.maximum(jnp.sum(in_all), 1.0),
         jerk_sum=jnp.einsum("sc,sck->k", weight, windows),
         jerk_count=jnp.sum(weight),

@@ -24,19 +24,21 @@ def pairwise_hip_distances(positions: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.sum(d**2, axis=-1) + 1e-12)
 
 
-def _real_pairs(real: jax.Array) -> jax.Array:
-    """``[C]`` -> ``[C, C]`` weights of unordered real pairs i < j."""
+def _real_pairs(real: jax.Array, frames: int) -> jax.Array:
+    """Weights ``[C, C, F]`` of unordered real pairs i < j: ``real`` is ``[C]`` (the same in every
+    frame) or ``[F, C]`` (characters joining or leaving during the motion)."""
     r = real.astype(jnp.float32)
+    r = jnp.broadcast_to(r, (frames, r.shape[-1])).T  # [C, F]
     upper = jnp.triu(jnp.ones((r.shape[0], r.shape[0])), k=1)
-    return r[:, None] * r[None, :] * upper
+    return upper[:, :, None] * r[:, None, :] * r[None, :, :]
 
 
 def hip_distance(positions: jax.Array, real: jax.Array) -> jax.Array:
     """SPEC §6 HD: ``2 / (N (N-1) F) sum_f sum_{i<j} |h_i[f] - h_j[f]|`` over real characters.
 
-    positions ``[C, F, 22, 3]``, real ``[C]`` -> scalar (metres)."""
+    positions ``[C, F, 22, 3]``, real ``[C]`` or ``[F, C]`` -> scalar (metres)."""
     d = pairwise_hip_distances(positions)
-    w = _real_pairs(real)[:, :, None] * jnp.ones_like(d)
+    w = _real_pairs(real, d.shape[-1])
     return jnp.sum(d * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
@@ -50,17 +52,18 @@ def partner_mask(partner: jax.Array) -> jax.Array:
 def non_partner_close_share(positions: jax.Array, partner: jax.Array, real: jax.Array,
                             threshold: float = CLOSE_THRESHOLD_M) -> jax.Array:
     """Share of non-partner (pair, frame) samples of real characters with hip distance below
-    ``threshold``. positions ``[C, F, 22, 3]``, partner ``[F, C]``, real ``[C]`` -> scalar."""
+    ``threshold``. positions ``[C, F, 22, 3]``, partner ``[F, C]``, real ``[C]`` or ``[F, C]`` -> scalar."""
     d = pairwise_hip_distances(positions)
-    w = _real_pairs(real)[:, :, None] * (1.0 - partner_mask(partner))
+    w = _real_pairs(real, d.shape[-1]) * (1.0 - partner_mask(partner))
     return jnp.sum((d < threshold) * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
 def distance_samples(positions: jax.Array, partner: jax.Array, real: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """All real (pair, frame) hip distances with their partner flag, for density plots.
-    -> (distances ``[C, C, F]``, is_partner ``[C, C, F]``, weight ``[C, C, F]`` (real i<j))."""
+    real ``[C]`` or ``[F, C]``. -> (distances ``[C, C, F]``, is_partner ``[C, C, F]``, weight
+    ``[C, C, F]`` (real i<j))."""
     d = pairwise_hip_distances(positions)
-    w = _real_pairs(real)[:, :, None] * jnp.ones_like(d)
+    w = _real_pairs(real, d.shape[-1])
     return d, partner_mask(partner), w
 
 

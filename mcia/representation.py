@@ -1,4 +1,4 @@
-"""Per-person representation: InterGen's 262 numbers a frame (SPEC §2.2).
+"""Per-person representation: InterGen's 262 numbers a frame (docs/METHOD.md, Representation).
 
 Everything here is pure ``jax.numpy`` and works under ``jit``, ``vmap`` and ``grad``:
 canonicalisation runs inside the differentiable guidance function, mirror and swap inside
@@ -191,7 +191,8 @@ def to_world(points: jax.Array, frame: CanonicalFrame) -> jax.Array:
 def canonicalize(
     positions: jax.Array, rotations: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array | None, CanonicalFrame]:
-    """Put a two-person window in its canonical frame (SPEC §2.2).
+    """Put a two-person window in its canonical frame (A's pelvis at the xz origin, facing +Z,
+    at frame 0).
 
     Args:
       positions: ``[2, frames, 22, 3]`` world positions (y-up, floor at 0).

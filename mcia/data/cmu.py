@@ -1,4 +1,4 @@
-"""Real two-person BVH pairs (CMU) in the 22-joint SMPL layout, metres, y-up, 30 fps (SPEC §2, §2.1).
+"""Real two-person BVH pairs (CMU) in the 22-joint SMPL layout, metres, y-up, 30 fps.
 
 Per file: parse the BVH, pick a skeleton *profile* by the joint names found, scale the figure
 (offsets and root translation alike) to metres, drop the profile's non-motion frames, resample
@@ -7,13 +7,13 @@ the source joints. Per pair: both persons are grounded together, once per trial.
 
 Profiles:
 
-- ``daz``: the cgspeed DAZ/Poser figure of ``cmu_duets`` (root ``hip``). Mapping per SPEC §2.1;
+- ``daz``: the cgspeed DAZ/Poser figure of ``cmu_duets`` (root ``hip``). Mapping: ``DAZ_PROFILE``;
   spine3 = midpoint of chest and neck with chest's rotation; left/right_foot (toes) = the End
   Site of lFoot/rFoot with lFoot/rFoot's rotation. The true rate is 60 fps whatever the header
   says. Metres per unit depend on the subject (the number before the first "_" of the file
   name): 60 -> 1.30, 61 -> 1.22 (``DAZ_SUBJECT_SCALES``); other subjects need ``scale=``.
 - ``cmu_mb``: the CMU MotionBuilder-friendly skeleton (root ``Hips``), 1 unit = 0.056444 m,
-  fps from the header (120 for CMU), frame 0 (a T-pose) dropped. Mapping per SPEC §2.1. Its
+  fps from the header (120 for CMU), frame 0 (a T-pose) dropped. Mapping: ``CMU_MB_PROFILE``. Its
   spine3 and collars coincide with other joints (zero offsets), so they are derived:
   spine3 = midpoint of Spine1 and Neck1, with Neck's rotation (Neck sits at Spine1 and its
   rotation carries the Spine1 -> Neck1 segment that spine3 lies on); left/right_collar = one

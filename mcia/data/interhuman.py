@@ -1,4 +1,4 @@
-"""InterHuman on-disk format as ``TwoPersonMotion`` (SPEC §2), so the same model trains on it.
+"""InterHuman on-disk format as ``TwoPersonMotion``, so the same model trains on it.
 
 Layout: ``<root>/motions_processed/person1/<name>.npy`` and ``.../person2/<name>.npy``, each a
 ``[frames, columns]`` array at 30 fps: columns 0:186 are 62 joints x 3 positions (z-up,
@@ -14,7 +14,7 @@ Conversions:
   ``(R00, R10, R20, R01, R11, R21)``; Gram–Schmidt makes them orthonormal and the third column
   is their cross product.
 - Joint 0 (pelvis): InterHuman stores no root rotation; it is the identity here. Downstream
-  features use the local rotations of joints 1..21 only (SPEC §2.2, slice 132:258).
+  features use the local rotations of joints 1..21 only (feature slice 132:258).
 - Grounding (``ground=True``): the same rule as the CMU loader (``cmu.floor_height``), applied
   once per pair.
 """

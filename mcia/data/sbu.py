@@ -1,4 +1,4 @@
-"""SBU Kinect Interaction (v2.0, clean) skeletons in the 22-joint SMPL layout (SPEC §2.1).
+"""SBU Kinect Interaction (v2.0, clean) skeletons in the 22-joint SMPL layout.
 
 Research use only; cite Yun et al., "Two-person Interaction Detection Using Body-Pose Features
 and Multiple Instance Learning", CVPR Workshops (HAU3D) 2012.

@@ -1,4 +1,4 @@
-"""The 22-joint SMPL/HumanML3D/InterHuman joint layout used everywhere downstream (SPEC §2.1)."""
+"""The 22-joint SMPL/HumanML3D/InterHuman joint layout used everywhere downstream."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ LEFT_HIP, RIGHT_HIP = 1, 2
 LEFT_ANKLE, RIGHT_ANKLE = 7, 8
 LEFT_FOOT, RIGHT_FOOT = 10, 11  # toes
 LEFT_SHOULDER, RIGHT_SHOULDER = 16, 17
-# Foot-contact joints in the order of feature slice 258:262 (SPEC §2.2): left ankle, left toe,
+# Foot-contact joints in the order of feature slice 258:262: left ankle, left toe,
 # right ankle, right toe.
 FOOT_JOINTS = np.array([LEFT_ANKLE, LEFT_FOOT, RIGHT_ANKLE, RIGHT_FOOT], dtype=np.int32)
 # Height thresholds (metres) for a contact at each of FOOT_JOINTS.

@@ -1,4 +1,4 @@
-"""Training losses of the two-character model (SPEC §3, InterGen's losses).
+"""Training losses of the two-character model, InterGen's (docs/METHOD.md, "Losses").
 
 All terms compare the predicted clean window with the true one. The geometric terms work on
 de-normalised positions (metres) and apply only to samples with diffusion step ``t <= t_max``
@@ -20,7 +20,7 @@ from mcia.data.skeleton import BONES, FOOT_JOINTS
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """Weights of SPEC §3 (InterGen's)."""
+    """InterGen's loss weights."""
 
     mse: float = 1.0
     velocity: float = 30.0

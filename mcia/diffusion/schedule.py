@@ -1,4 +1,4 @@
-"""Cosine noise schedule, forward noising and the DDIM update (SPEC §3).
+"""Cosine noise schedule, forward noising and the DDIM update.
 
 The schedule is a NamedTuple of arrays, so it is a pytree: pass it into ``jit``-ed functions
 as an argument, never close over a global. Timesteps index the schedule from 0 (least noise)

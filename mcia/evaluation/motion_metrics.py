@@ -3,21 +3,22 @@
 Pure ``jax.numpy``; every function jit-compiles and broadcasts over leading dims, so one call
 scores a whole batch of windows ``[N, 2, frames, 22, 3]``. Positions are per frame, and every
 velocity-like quantity here is **per frame** (m/frame, not m/s: multiply by ``FPS`` = 30 for
-m/s), like the representation's velocities (SPEC §2.2).
+m/s), like the representation's velocities.
 
 Definitions (what a number means):
 
 - **foot skating**: the mean horizontal (xz) displacement per frame of the foot joints
   (ankles and toes, ``FOOT_JOINTS``) over the (frame, joint) pairs where the joint is in
-  contact, i.e. below its SPEC §2.2 height threshold (0.12 m ankles, 0.05 m toes) at both ends
+  contact, i.e. below the foot-contact height threshold (0.12 m ankles, 0.05 m toes) at both ends
   of the step. The usual "a planted foot should not slide" measure of motion generation papers;
   the contact is by height only (not by speed, which would hide the sliding it measures).
 - **bone-length error**: mean absolute deviation of the 21 bone lengths from a reference.
 - **partner hip distance**: pelvis-to-pelvis distance on the ground plane (x, z).
 - **penetration share**: share of frames whose partner hip distance is below 0.2 m (two
   bodies cannot stand that close without passing through each other).
-- **jerk**: FlowMDM's convention (SPEC §6): third finite difference of the positions per frame,
-  no division by dt; per frame the max over joints of its L1 norm ``|jx| + |jy| + |jz|``.
+- **jerk**: FlowMDM's convention (docs/METHOD.md, Evaluation): third finite difference of the
+  positions per frame, no division by dt; per frame the max over joints of its L1 norm
+  ``|jx| + |jy| + |jz|``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Scene-level metrics (SPEC §6): hip distance, non-partner closeness, partner changes.
+"""Scene-level metrics: hip distance, non-partner closeness, partner changes (docs/METHOD.md,
+Evaluation).
 
 All take real characters only: virtual partners never reach a scene's output, and imaginary
 slots are excluded through ``real``. Hips are measured on the ground plane (x, z), as the
@@ -34,7 +35,8 @@ def _real_pairs(real: jax.Array, frames: int) -> jax.Array:
 
 
 def hip_distance(positions: jax.Array, real: jax.Array) -> jax.Array:
-    """SPEC §6 HD: ``2 / (N (N-1) F) sum_f sum_{i<j} |h_i[f] - h_j[f]|`` over real characters.
+    """HD, the paper's eq. (17): ``2 / (N (N-1) F) sum_f sum_{i<j} |h_i[f] - h_j[f]|`` over real
+    characters.
 
     positions ``[C, F, 22, 3]``, real ``[C]`` or ``[F, C]`` -> scalar (metres)."""
     d = pairwise_hip_distances(positions)

@@ -1,4 +1,4 @@
-"""Seam jump, seam jerk and the minimal kinetic Fréchet distance on hand-built motions."""
+"""Seam jump and seam jerk on hand-built motions."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcia.data.skeleton import FPS, PELVIS
 from mcia.evaluation import seams
 from test_sample_quality import standing
 
@@ -73,21 +72,3 @@ def test_bad_seams_are_clear_errors():
         seams.seam_jerk_window(clip, SEAM, 9)
     with pytest.raises(ValueError, match=r"positions must be \[..., frames >= 2, 22, 3\]"):
         seams.body_seam_jump(jnp.zeros((FRAMES, 21, 3)), SEAM)
-
-
-def test_kinetic_features_and_frechet_distance():
-    clip = walking(velocity=(0.01, 0.02, 0.0))
-    feats = np.asarray(jax.jit(seams.kinetic_features)(jnp.asarray(clip)))
-    assert feats.shape == (seams.KINETIC_DIM,)
-    np.testing.assert_allclose(feats[:22], (0.01 * FPS) ** 2, rtol=1e-3)  # horizontal (m/s)^2
-    np.testing.assert_allclose(feats[22:44], (0.02 * FPS) ** 2, rtol=1e-3)  # vertical
-    np.testing.assert_allclose(feats[44:], 0.0, atol=1e-2)  # no acceleration
-    assert float(feats[PELVIS]) > 0
-    rng = np.random.default_rng(0)
-    reference = rng.normal(size=(200, 5)).astype(np.float32) * np.array([1, 2, 3, 4, 5], np.float32)
-    assert float(seams.frechet_distance(jnp.asarray(reference), jnp.asarray(reference))) == pytest.approx(0.0, abs=1e-3)
-    # Shifted by two standard deviations in each of 5 features: 5 * 2^2, the covariances equal.
-    shifted = reference + 2.0 * reference.std(axis=0)
-    assert float(seams.frechet_distance(jnp.asarray(shifted), jnp.asarray(reference))) == pytest.approx(20.0, rel=1e-3)
-    with pytest.raises(ValueError, match="at least 2 samples"):
-        seams.frechet_distance(jnp.asarray(reference[:1]), jnp.asarray(reference))

@@ -19,10 +19,8 @@ Definitions:
 - **raw seam jerk peak**: the peak over the window of the jerk curve averaged over all
   sequences (windows x persons) — the scene's TS computed on inpainted windows, with no seam
   blending ("raw").
-- **kinetic Fréchet distance** (a minimal FID_k, for want of the full one): per person, 66
-  kinetic features (each joint's mean horizontal and vertical squared speed in (m/s)^2 and
-  mean acceleration norm in m/s^2), z-scored by the reference set's mean and std, then the
-  Fréchet distance of Gaussians fitted to the two sets.
+
+Realism of the generated frames (FID_k, FID_g) is :mod:`mcia.evaluation.realism`'s.
 
 The array functions are pure ``jax.numpy``, jit-compile (``seam`` and ``half`` static) and
 broadcast over leading dims; :func:`summarize` pools them on the host.
@@ -36,11 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcia.data.skeleton import FPS, NUM_JOINTS, PELVIS
+from mcia.data.skeleton import PELVIS
 from mcia.evaluation.motion_metrics import _check_motion, jerk_curve
 
 SEAM_HALF = 8  # jerk entries each side of the seam's centre entry (fits a 10-frame prefix)
-KINETIC_DIM = 3 * NUM_JOINTS  # kinetic_features per person
 
 
 def _check_seam(positions: jax.Array, seam: int, name: str) -> jax.Array:
@@ -124,56 +121,9 @@ def summarize(scores: dict, weight: np.ndarray | None = None) -> dict:
     }
 
 
-# ----------------------------------------------------------------------------- realism (minimal FID_k)
-
-
-@jax.jit
-def kinetic_features(positions: jax.Array) -> jax.Array:
-    """66 kinetic features of one person's motion: ``[..., F, 22, 3] -> [..., 66]``, F >= 3.
-
-    Per joint: mean horizontal (xz) squared speed and mean vertical squared speed ((m/s)^2),
-    and the mean acceleration norm (m/s^2), in that order of blocks.
-    """
-    positions = _check_motion(positions, "kinetic_features", min_frames=3)
-    vel = (positions[..., 1:, :, :] - positions[..., :-1, :, :]) * FPS  # [..., F-1, 22, 3]
-    acc = (vel[..., 1:, :, :] - vel[..., :-1, :, :]) * FPS
-    horizontal = jnp.mean(jnp.square(vel[..., 0]) + jnp.square(vel[..., 2]), axis=-2)  # [..., 22]
-    vertical = jnp.mean(jnp.square(vel[..., 1]), axis=-2)
-    expenditure = jnp.mean(_norm(acc), axis=-2)
-    return jnp.concatenate([horizontal, vertical, expenditure], axis=-1)
-
-
-def _sqrtm_psd(m: jax.Array) -> jax.Array:
-    """Square root of a symmetric positive semi-definite matrix by eigendecomposition."""
-    values, vectors = jnp.linalg.eigh((m + m.T) / 2)
-    return (vectors * jnp.sqrt(jnp.maximum(values, 0.0))) @ vectors.T
-
-
-@jax.jit
-def frechet_distance(features: jax.Array, reference: jax.Array) -> jax.Array:
-    """Fréchet distance of Gaussians fitted to ``features [N, D]`` and ``reference [M, D]``,
-    both z-scored by the reference's per-feature mean and std: ``|mu1 - mu2|^2 +
-    tr(S1 + S2 - 2 (S2^1/2 S1 S2^1/2)^1/2)`` -> scalar. Needs N, M >= 2."""
-    if features.ndim != 2 or reference.ndim != 2 or features.shape[1] != reference.shape[1]:
-        raise ValueError(f"frechet_distance: features [N, D] and reference [M, D], got {features.shape}, {reference.shape}")
-    if features.shape[0] < 2 or reference.shape[0] < 2:
-        raise ValueError(f"frechet_distance: needs at least 2 samples a set, got {features.shape[0]}, {reference.shape[0]}")
-    mean, std = jnp.mean(reference, axis=0), jnp.std(reference, axis=0)
-    a = (features - mean) / jnp.maximum(std, 1e-8)
-    b = (reference - mean) / jnp.maximum(std, 1e-8)
-    cov_a, cov_b = jnp.cov(a, rowvar=False), jnp.cov(b, rowvar=False)
-    root_b = _sqrtm_psd(cov_b)
-    cross = _sqrtm_psd(root_b @ cov_a @ root_b)  # similar to (S1 S2)^1/2, so the same trace
-    diff = jnp.mean(a, axis=0) - jnp.mean(b, axis=0)
-    return jnp.sum(diff**2) + jnp.trace(cov_a) + jnp.trace(cov_b) - 2.0 * jnp.trace(cross)
-
-
 __all__ = [
-    "KINETIC_DIM",
     "SEAM_HALF",
     "body_seam_jump",
-    "frechet_distance",
-    "kinetic_features",
     "pelvis_seam_jump",
     "seam_jerk_window",
     "seam_scores",

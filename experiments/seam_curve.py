@@ -1,0 +1,242 @@
+"""How well models continue an observed prefix: the seam, measured per model (a training curve).
+
+    python -m experiments.seam_curve --models runs/x/model_*.msgpack mcia/assets/salsa/model.msgpack
+                                     [--ddim-steps 20 8] [--windows 64] [--out out/seam_curve]
+
+For each model file, ``windows`` held-out windows of the model's own split (spread over the
+held-out pairs or sets) are sampled with their first ``observed_frames`` frames given and no
+seam blending, in two kinds, as a scene uses the model:
+
+- ``both``: both persons observed (a pair that keeps dancing together);
+- ``one``: one person observed (A in even windows, B in odd ones) beside a virtual partner
+  (nothing of it observed).
+
+Scored (``mcia.evaluation.seams``; the sample-quality experiment's window metrics): pelvis and
+whole-body seam jump (median, m), the raw seam jerk peak (peak of the mean jerk curve around the
+seam), partner hip distance, penetration and foot skating on the generated frames, and FID_k,
+FID_g, FID_i (``mcia.evaluation.realism``) of the generated frames (the seam is scored apart)
+— each beside the data's value on the held-out windows at the same frames. Only persons with an
+observed prefix count for the seam. Two diagnostics of where the jump comes from: the generated
+motion's own pelvis step one frame later (``generated_step_m``) and the distance of the first
+generated pelvis from the data's (``first_frame_to_data_m``).
+
+Results are merged into ``out/seam_curve.json`` and ``out/seam_curve.csv`` (one row per model,
+DDIM steps and kind; a model already measured with the same settings is skipped, so the command
+can be rerun as checkpoints arrive), with ``seam_curve.png``: the seam jump against training step.
+The same noise keys are used for every model, so the differences between checkpoints are the models'.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.sample_quality import SampleQualityConfig, held_out_windows, median_skeletons, window_metrics
+from mcia import representation as rep
+from mcia import viz
+from mcia.cli import parse_config, run_main
+from mcia.data.skeleton import PELVIS
+from mcia.diffusion import pretrained
+from mcia.diffusion.sampler import SamplerConfig
+from mcia.evaluation import motion_metrics as mm
+from mcia.evaluation import realism, seams
+
+KINDS = ("both", "one")
+CSV_COLUMNS = (
+    "model", "step", "ddim_steps", "kind", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
+    "first_frame_to_data_m", "fid_k", "fid_g", "fid_i",
+    "median_partner_hip_distance_m", "penetration_share", "foot_skating",
+    "data_seam_jump_m", "data_seam_jump_body_m", "data_seam_jerk_peak", "data_mean_jerk",
+    "data_median_partner_hip_distance_m", "data_penetration_share", "data_foot_skating", "seconds",
+)
+
+
+@dataclass(frozen=True)
+class SeamCurveConfig:
+    """Mirrored one to one on the command line."""
+
+    models: tuple[str, ...] = (str(pretrained.DEFAULT_MODEL_PATH),)
+    ddim_steps: tuple[int, ...] = (SamplerConfig.num_steps, 8)
+    windows: int = 64  # held-out windows of each kind
+    observed_frames: int = 10  # H: the prefix given (the scene's observed clip)
+    seam_half: int = seams.SEAM_HALF  # jerk entries each side of the seam's centre entry
+    seed: int = 0  # the same noise for every model
+    out: str = "out/seam_curve"
+    bvh_dir: Optional[str] = None  # None = the directory the model was trained on (its meta)
+    data_dir: str = "data"  # dataset cache
+    motion_type: Optional[str] = None  # None = the model's first motion type
+    redo: bool = False  # re-measure models already in the results
+
+    def __post_init__(self):
+        if not self.models:
+            raise ValueError("--models: give at least one model file")
+        if self.windows < 2:
+            raise ValueError(f"--windows must be >= 2, got {self.windows}")
+        if not self.ddim_steps or min(self.ddim_steps) < 1:
+            raise ValueError(f"--ddim-steps must be >= 1, got {list(self.ddim_steps)}")
+        if self.seam_half < 0 or self.observed_frames < 2 + self.seam_half:
+            raise ValueError(f"--observed-frames {self.observed_frames} must be >= 2 + --seam-half "
+                             f"{self.seam_half} >= 2 (the seam jerk window)")
+
+
+def kind_masks(n: int, frames: int, h: int) -> dict:
+    """Per kind: sampler mask ``[n, 2, F, 1]`` and the persons with a seam ``[n, 2]``."""
+    prefix = (np.arange(frames) < h).astype(np.float32)[None, None, :, None]
+    persons = {"both": np.ones((n, 2), np.float32),
+               "one": np.stack([np.arange(n) % 2 == 0, np.arange(n) % 2 == 1], 1).astype(np.float32)}
+    return {k: (jnp.asarray(p[:, :, None, None] * prefix), p) for k, p in persons.items()}
+
+
+def generated_features(positions: np.ndarray, h: int) -> dict:
+    """Realism features (kinetic, geometric, interaction) of the generated frames ``h:`` (the seam
+    is scored on its own): ``[N, 2, F, 22, 3]`` -> ``{set: [rows, D]}``."""
+    return jax.jit(realism.pair_window_features)(jnp.asarray(positions[:, :, h:]))
+
+
+def data_reference(test: np.ndarray, h: int, half: int) -> dict:
+    """The data's values at the same frames, on every held-out window ``[M, 2, F, 262]``."""
+    positions = np.asarray(rep.features_to_positions(jnp.asarray(test)))
+    references = jnp.asarray(median_skeletons(positions))
+    quality = window_metrics(jnp.asarray(positions), references, h)
+    return {
+        "positions": positions,
+        "references": references,
+        "features": {k: realism.gaussian_stats(v) for k, v in generated_features(positions, h).items()},
+        "seam": seams.summarize(seams.seam_scores(jnp.asarray(positions), h, half)),
+        "mean_jerk": float(jnp.mean(mm.jerk_curve(jnp.asarray(positions)))),
+        "quality": {k: float(quality[k]) for k in ("median_partner_hip_distance_m", "penetration_share", "foot_skating")},
+    }
+
+
+def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]:
+    """Rows (one per DDIM steps and kind) for one model file; ``cache`` keeps the held-out data
+    per split between models."""
+    model = pretrained.load_model(path)
+    meta = model.meta
+    motion_type = pretrained.motion_type_index(model, config.motion_type or model.motion_types[0])
+    split_key = json.dumps([meta.get("train_config", {}).get(k) for k in ("bvh_dir", "window", "stride", "classes")]
+                           + [meta.get("data", {}).get("test_pairs")])
+    if split_key not in cache:
+        test, info = held_out_windows(SampleQualityConfig(bvh_dir=config.bvh_dir, data_dir=config.data_dir), meta)
+        cache[split_key] = (test, info, data_reference(test, config.observed_frames, config.seam_half))
+    test, info, data = cache[split_key]
+    n, h, frames = config.windows, config.observed_frames, test.shape[2]
+    if frames > model.config.max_frames:
+        raise ValueError(f"{path}: held-out windows of {frames} frames exceed the model's max_frames {model.config.max_frames}")
+    chosen = np.linspace(0, len(test) - 1, n).round().astype(int)
+    observed = rep.normalize(jnp.asarray(test[chosen]), model.stats)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), n)
+    rows = []
+    for steps in config.ddim_steps:
+        sampler = SamplerConfig(num_steps=steps)  # raw seams: sample_batch blends nothing
+        for kind, (mask, persons) in kind_masks(n, frames, h).items():
+            t0 = time.time()
+            x0 = jax.block_until_ready(pretrained.sample_batch(model, keys, observed, mask, motion_type, sampler))
+            positions = np.asarray(rep.features_to_positions(rep.denormalize(x0, model.stats)))
+            mm.check_finite(positions, f"{path}: {kind} samples")
+            seam = seams.summarize(seams.seam_scores(jnp.asarray(positions), h, config.seam_half), weight=persons)
+            quality = window_metrics(jnp.asarray(positions), data["references"], h)
+            # Is the jump the seam's alone? The generated motion's own next step, and how far its
+            # first frame lies from the data's (the futures barely diverge in one frame).
+            chosen_positions = data["positions"][chosen]
+            own_step = np.asarray(seams.pelvis_seam_jump(jnp.asarray(positions), h + 1))
+            to_truth = np.linalg.norm(positions[:, :, h, PELVIS] - chosen_positions[:, :, h, PELVIS], axis=-1)
+            on = persons > 0
+            fids = {f"fid_{k[0]}": round(realism.fid(realism.gaussian_stats(v), data["features"][k]), 4)
+                    for k, v in generated_features(positions, h).items()}  # fid_k, fid_g, fid_i
+            row = {
+                "model": str(path), "step": meta.get("step"), "ddim_steps": steps, "kind": kind,
+                "windows": n, "seed": config.seed, "observed_frames": h, "seam_half": config.seam_half,
+                **{k: round(v, 6) for k, v in seam.items() if isinstance(v, float)},
+                "seam_jerk_peak_offset": seam["seam_jerk_peak_offset"],
+                "generated_step_m": round(float(np.median(own_step[on])), 6),
+                "first_frame_to_data_m": round(float(np.median(to_truth[on])), 6),
+                "seam_jerk_window": seam["seam_jerk_window"],
+                **fids,
+                **{k: round(float(quality[k]), 6) for k in data["quality"]},
+                **{f"data_{k}": round(v, 6) for k, v in data["seam"].items() if isinstance(v, float)},
+                "data_mean_jerk": round(data["mean_jerk"], 6),
+                **{f"data_{k}": round(v, 6) for k, v in data["quality"].items()},
+                "data_windows": info["test_windows"],
+                "seconds": round(time.time() - t0, 1),
+            }
+            print(f"{Path(path).name} step {row['step']} ddim {steps} {kind}: seam jump {row['seam_jump_m']:.3f} m "
+                  f"(body {row['seam_jump_body_m']:.3f}; data {row['data_seam_jump_m']:.3f}; own next step "
+                  f"{row['generated_step_m']:.3f}; to data {row['first_frame_to_data_m']:.3f}), jerk peak "
+                  f"{row['seam_jerk_peak']:.3f} (data {row['data_seam_jerk_peak']:.3f}, mean {row['data_mean_jerk']:.3f}), "
+                  f"FID_k {row['fid_k']:.2f} FID_g {row['fid_g']:.2f}, partner {row['median_partner_hip_distance_m']:.2f} m "
+                  f"(data {row['data_median_partner_hip_distance_m']:.2f}), pen {row['penetration_share']:.3f}, "
+                  f"skate {row['foot_skating']:.4f} (data {row['data_foot_skating']:.4f}) [{row['seconds']} s]", flush=True)
+            rows.append(row)
+    return rows
+
+
+def _same_settings(row: dict, config: SeamCurveConfig) -> bool:
+    settings = ("windows", "seed", "observed_frames", "seam_half")
+    return all(row.get(k) == getattr(config, k) for k in settings)
+
+
+def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[str]:
+    """``seam_curve.json`` (every row), ``seam_curve.csv`` (the scalar columns), ``seam_curve.png``
+    (the rows measured with ``config``'s settings)."""
+    rows = sorted(rows, key=lambda r: (r["kind"], r["ddim_steps"], r["step"] if r["step"] is not None else -1, r["model"]))
+    (out / "seam_curve.json").write_text(json.dumps({"rows": rows}, indent=1))
+    with open(out / "seam_curve.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    files = [str(out / "seam_curve.json"), str(out / "seam_curve.csv")]
+    rows = [r for r in rows if _same_settings(r, config)]
+    steps = sorted({r["step"] for r in rows if r["step"] is not None})
+    if len(steps) >= 2:
+        table = {"step": np.asarray(steps, float)}
+        for kind in KINDS:
+            for ddim in sorted({r["ddim_steps"] for r in rows}):
+                by_step = {r["step"]: r["seam_jump_m"] for r in rows if r["kind"] == kind and r["ddim_steps"] == ddim}
+                table[f"{kind}, {ddim} DDIM steps"] = np.asarray([by_step.get(s, np.nan) for s in steps], float)
+        table["data"] = np.full(len(steps), rows[0]["data_seam_jump_m"])
+        files.append(str(viz.plot_curves(table, out / "seam_curve.png", "step", [k for k in table if k != "step"],
+                                         title="pelvis seam jump (median, no blending)", xlabel="training step",
+                                         ylabel="m")))
+    return files
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(SeamCurveConfig, argv, description=__doc__)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    previous = out / "seam_curve.json"
+    rows = json.loads(previous.read_text())["rows"] if previous.is_file() else []
+    wanted = {(m, s) for m in config.models for s in config.ddim_steps}
+    done = {(r["model"], r["ddim_steps"]) for r in rows if _same_settings(r, config)}
+    if config.redo:
+        rows = [r for r in rows if (r["model"], r["ddim_steps"]) not in wanted]
+        done = set()
+    cache: dict = {}
+    for path in config.models:
+        todo = tuple(s for s in config.ddim_steps if (str(path), s) not in done)
+        if not todo:
+            print(f"{path}: already measured (--redo to measure again)")
+            continue
+        rows = [r for r in rows if not (r["model"] == str(path) and r["ddim_steps"] in todo)]
+        rows += measure_model(str(path), dataclasses.replace(config, ddim_steps=todo), cache)
+        write_results(out, rows, config)  # after every model: a long run keeps what it measured
+    files = write_results(out, rows, config)
+    summary = {"rows": len(rows), "files": files,
+               "measured": [{k: r[k] for k in ("model", "step", "ddim_steps", "kind", "seam_jump_m", "seam_jerk_peak")}
+                            for r in rows if (r["model"], r["ddim_steps"]) in wanted]}
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    run_main(main)

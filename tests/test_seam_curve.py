@@ -1,0 +1,65 @@
+"""The seam-curve experiment end to end on a tiny model and real held-out windows."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DUETS = REPO.parent / "shared" / "data" / "cmu_duets"
+
+
+def test_kind_masks_observe_both_or_one_person():
+    from experiments.seam_curve import kind_masks
+
+    masks = kind_masks(3, 8, 5)
+    both, persons = masks["both"]
+    assert both.shape == (3, 2, 8, 1) and float(both.sum()) == 3 * 2 * 5 and persons.sum() == 6
+    one, persons = masks["one"]
+    np.testing.assert_array_equal(persons, [[1, 0], [0, 1], [1, 0]])
+    np.testing.assert_array_equal(np.asarray(one)[1, :, :, 0].sum(axis=1), [0, 5])
+
+
+def test_bad_settings_are_clear_errors():
+    from experiments.seam_curve import SeamCurveConfig
+
+    with pytest.raises(ValueError, match="--observed-frames 6 must be >= 2 \\+ --seam-half 8"):
+        SeamCurveConfig(observed_frames=6)
+    with pytest.raises(ValueError, match="--models"):
+        SeamCurveConfig(models=())
+
+
+@pytest.mark.skipif(not DUETS.is_dir(), reason="../shared/data/cmu_duets not present")
+def test_seam_curve_end_to_end(tmp_path, capsys):
+    from experiments import seam_curve
+    from test_pretrained import train_tiny
+
+    duets = tmp_path / "duets"
+    duets.mkdir()
+    for trial in ("05", "10", "12"):  # one training pair, the two default held-out pairs
+        for subject in ("60", "61"):
+            os.symlink(DUETS / f"{subject}_{trial}_scaled.bvh", duets / f"{subject}_{trial}_scaled.bvh")
+    model = train_tiny(tmp_path / "run", window=16)
+    out = tmp_path / "curve"
+    argv = ["--models", model, "--out", str(out), "--windows", "4", "--ddim-steps", "2", "--observed-frames", "6",
+            "--seam-half", "3", "--bvh-dir", str(duets), "--data-dir", str(tmp_path / "cache")]
+    seam_curve.main(argv)
+    rows = json.loads((out / "seam_curve.json").read_text())["rows"]
+    assert [(r["kind"], r["ddim_steps"], r["step"]) for r in rows] == [("both", 2, 2), ("one", 2, 2)]
+    for r in rows:
+        for key in seam_curve.CSV_COLUMNS[4:]:
+            assert np.isfinite(r[key]), key
+        assert len(r["seam_jerk_window"]) == 7
+        # Real held-out dancers continue themselves: a pelvis step of a few cm, a smooth seam.
+        assert 0.002 < r["data_seam_jump_m"] < 0.05 and r["data_seam_jerk_peak"] < 4 * r["data_mean_jerk"]
+        # An untrained model does not continue anything.
+        assert r["seam_jump_m"] > 3 * r["data_seam_jump_m"]
+    assert (out / "seam_curve.csv").read_text().splitlines()[0].startswith("model,step,ddim_steps,kind")
+    capsys.readouterr()
+    seam_curve.main(argv)  # measured already: skipped, the results kept
+    assert "already measured" in capsys.readouterr().out
+    assert len(json.loads((out / "seam_curve.json").read_text())["rows"]) == 2

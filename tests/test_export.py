@@ -106,3 +106,21 @@ def test_bad_input():
     bad[2, 3, 1] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         export.positions_to_bvh(bad)
+
+
+def test_partner_table(tmp_path):
+    partners = np.array([[1, 0, 3, 2], [2, 3, 0, 1], [2, -1, 0, -1]])
+    path = tmp_path / "partners.json"
+    export.write_partners_json(path, partners, frames_per_clip=30)
+    import json
+
+    table = json.loads(path.read_text())
+    assert (table["characters"], table["frames"], table["fps"]) == (4, 90, 30.0)
+    assert [(c["first_frame"], c["last_frame"]) for c in table["clips"]] == [(0, 29), (30, 59), (60, 89)]
+    assert table["clips"][1]["pairs"] == [[0, 2], [1, 3]] and table["clips"][1]["formed"] == [[0, 2], [1, 3]]
+    assert table["clips"][2] == {"clip": 2, "first_frame": 60, "last_frame": 89, "pairs": [[0, 2]],
+                                 "alone": [1, 3], "formed": []}
+    with pytest.raises(ValueError, match="clip 0: character 0 names 1, who does not name it back"):
+        export.partner_table(np.array([[1, 2, 1]]), 10)
+    with pytest.raises(ValueError, match="index below 3"):
+        export.partner_table(np.array([[3, 0, 1]]), 10)

@@ -20,10 +20,13 @@ positions exactly (to the 6 decimals written, ~1e-6 m) when bone lengths are con
 the multi-child configurations are rigid, as in the CMU loader's output. Otherwise bones are
 drawn at their median length and the error is the bone-length deviation, accumulated along
 each chain (the shape is right, the lengths are the median ones).
+
+Also here: ``partners.json``, who dances with whom in each clip of a scene (:func:`partner_table`).
 """
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -207,3 +210,40 @@ def write_smpl_bvh(
         raise ValueError(f"rotations must be [frames, {NUM_JOINTS}, 3, 3], got {np.shape(rotations)}")
     data = positions_to_bvh(positions, fps)
     bvh.write_bvh(path, data.skeleton, data.motion, data.frame_time)
+
+
+def partner_table(partners: np.ndarray, frames_per_clip: int, fps: float = FPS) -> dict:
+    """Who dances with whom, per clip, as a JSON-ready dict (``partners.json``).
+
+    partners ``[clips, C]``: each character's partner index during the clip, -1 for none.
+    Each clip lists its frames (``first_frame``/``last_frame``, inclusive, at ``fps``), its
+    ``pairs`` (lower index first), the characters ``alone``, and the pairs ``formed`` there
+    that did not dance together in the clip before.
+    """
+    partners = np.asarray(partners)
+    if partners.ndim != 2 or partners.shape[0] < 1:
+        raise ValueError(f"partners must be [clips, characters], got {partners.shape}")
+    C = partners.shape[1]
+    if ((partners < -1) | (partners >= C)).any():
+        raise ValueError(f"partners must hold -1 or a character index below {C}")
+    idx = np.arange(C)
+    mutual = np.where(partners >= 0, partners[np.arange(len(partners))[:, None], np.maximum(partners, 0)] == idx, True)
+    if not mutual.all():
+        k, c = np.argwhere(~mutual)[0]
+        raise ValueError(f"partners: clip {k}: character {c} names {partners[k, c]}, who does not name it back")
+    clips, before = [], set()
+    for k, row in enumerate(partners):
+        pairs = [[int(a), int(b)] for a, b in enumerate(row) if b > a]
+        now = {tuple(p) for p in pairs}
+        clips.append({"clip": k, "first_frame": k * frames_per_clip, "last_frame": (k + 1) * frames_per_clip - 1,
+                      "pairs": pairs, "alone": [int(a) for a in np.nonzero(row < 0)[0]],
+                      "formed": [list(p) for p in sorted(now - before)] if k else []})
+        before = now
+    return {"fps": float(fps), "frames_per_clip": int(frames_per_clip), "characters": int(C),
+            "frames": int(len(partners) * frames_per_clip), "clips": clips}
+
+
+def write_partners_json(path: str | os.PathLike, partners: np.ndarray, frames_per_clip: int, fps: float = FPS) -> None:
+    """Write :func:`partner_table` as JSON."""
+    with open(path, "w") as f:
+        json.dump(partner_table(partners, frames_per_clip, fps), f, indent=1)

@@ -43,6 +43,21 @@ def test_claim_holds_only_when_the_interval_excludes_zero_on_the_claimed_side():
     assert again == stats.claim("x < y", 4, b + noise["difference"], b, "less")  # seeded: same numbers, same interval
 
 
+def test_a_pooled_statistic_claim_equals_the_paired_mean_claim_for_the_mean():
+    rng = np.random.default_rng(3)
+    shared = rng.normal(size=24)
+    a, b = shared - 0.5 + 0.2 * rng.normal(size=24), shared + 0.2 * rng.normal(size=24)
+    pooled = stats.statistic_claim("a < b", 4, np.mean, a, b, "less", resamples=4000)
+    direct = stats.claim("a < b", 4, a, b, "less")
+    assert pooled["holds"] and abs(pooled["difference"] - direct["difference"]) < 1e-12
+    np.testing.assert_allclose(pooled["ci95"], direct["ci95"], atol=0.03)
+    # A ratio of pooled sums (like a mean seam curve's value): paired seeds, the same draw for both.
+    num_a, num_b, count = a + 3.0, b + 3.0, np.full(24, 2.0)
+    ratio = lambda num, cnt: num.sum() / cnt.sum()  # noqa: E731
+    entry = stats.statistic_claim("ratio", 4, ratio, (num_a, count), (num_b, count), "less")
+    assert entry["holds"] and abs(entry["difference"] - (a - b).sum() / 48) < 1e-9
+
+
 def test_bad_input_is_a_clear_error():
     with pytest.raises(ValueError, match="paired per-seed vectors"):
         stats.paired_bootstrap(np.zeros(4), np.zeros(5))

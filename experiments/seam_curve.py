@@ -18,7 +18,8 @@ FID_g, FID_i (``mcia.evaluation.realism``) of the generated frames (the seam is 
 — each beside the data's value on the held-out windows at the same frames. Only persons with an
 observed prefix count for the seam. Two diagnostics of where the jump comes from: the generated
 motion's own pelvis step one frame later (``generated_step_m``) and the distance of the first
-generated pelvis from the data's (``first_frame_to_data_m``).
+generated pelvis from the data's (``first_frame_to_data_m``); and how much the generated motion
+moves at all (``joint_speed_m``: median per-frame displacement of every joint, m/frame).
 
 Results are merged into ``out/seam_curve.json`` and ``out/seam_curve.csv`` (one row per model,
 DDIM steps and kind; a model already measured with the same settings is skipped, so the command
@@ -53,9 +54,9 @@ from mcia.evaluation import realism, seams
 KINDS = ("both", "one")
 CSV_COLUMNS = (
     "model", "step", "ddim_steps", "kind", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
-    "first_frame_to_data_m", "fid_k", "fid_g", "fid_i",
+    "first_frame_to_data_m", "joint_speed_m", "fid_k", "fid_g", "fid_i",
     "median_partner_hip_distance_m", "penetration_share", "foot_skating",
-    "data_seam_jump_m", "data_seam_jump_body_m", "data_seam_jerk_peak", "data_mean_jerk",
+    "data_seam_jump_m", "data_seam_jump_body_m", "data_seam_jerk_peak", "data_mean_jerk", "data_joint_speed_m",
     "data_median_partner_hip_distance_m", "data_penetration_share", "data_foot_skating", "seconds",
 )
 
@@ -102,6 +103,11 @@ def generated_features(positions: np.ndarray, h: int) -> dict:
     return jax.jit(realism.pair_window_features)(jnp.asarray(positions[:, :, h:]))
 
 
+def joint_speed(positions: np.ndarray) -> np.ndarray:
+    """Per-frame 3-D displacement of every joint: ``[..., F, 22, 3] -> [..., F - 1, 22]`` m/frame."""
+    return np.linalg.norm(np.diff(positions, axis=-3), axis=-1)
+
+
 def data_reference(test: np.ndarray, h: int, half: int) -> dict:
     """The data's values at the same frames, on every held-out window ``[M, 2, F, 262]``."""
     positions = np.asarray(rep.features_to_positions(jnp.asarray(test)))
@@ -113,6 +119,7 @@ def data_reference(test: np.ndarray, h: int, half: int) -> dict:
         "features": {k: realism.gaussian_stats(v) for k, v in generated_features(positions, h).items()},
         "seam": seams.summarize(seams.seam_scores(jnp.asarray(positions), h, half)),
         "mean_jerk": float(jnp.mean(mm.jerk_curve(jnp.asarray(positions)))),
+        "joint_speed_m": float(np.median(joint_speed(positions[:, :, h:]))),
         "quality": {k: float(quality[k]) for k in ("median_partner_hip_distance_m", "penetration_share", "foot_skating")},
     }
 
@@ -151,6 +158,7 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
             own_step = np.asarray(seams.pelvis_seam_jump(jnp.asarray(positions), h + 1))
             to_truth = np.linalg.norm(positions[:, :, h, PELVIS] - chosen_positions[:, :, h, PELVIS], axis=-1)
             on = persons > 0
+            speed = float(np.median(joint_speed(positions[:, :, h:])))
             fids = {f"fid_{k[0]}": round(realism.fid(realism.gaussian_stats(v), data["features"][k]), 4)
                     for k, v in generated_features(positions, h).items()}  # fid_k, fid_g, fid_i
             row = {
@@ -160,18 +168,21 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
                 "seam_jerk_peak_offset": seam["seam_jerk_peak_offset"],
                 "generated_step_m": round(float(np.median(own_step[on])), 6),
                 "first_frame_to_data_m": round(float(np.median(to_truth[on])), 6),
+                "joint_speed_m": round(speed, 6),
                 "seam_jerk_window": seam["seam_jerk_window"],
                 **fids,
                 **{k: round(float(quality[k]), 6) for k in data["quality"]},
                 **{f"data_{k}": round(v, 6) for k, v in data["seam"].items() if isinstance(v, float)},
                 "data_mean_jerk": round(data["mean_jerk"], 6),
+                "data_joint_speed_m": round(data["joint_speed_m"], 6),
                 **{f"data_{k}": round(v, 6) for k, v in data["quality"].items()},
                 "data_windows": info["test_windows"],
                 "seconds": round(time.time() - t0, 1),
             }
             print(f"{Path(path).name} step {row['step']} ddim {steps} {kind}: seam jump {row['seam_jump_m']:.3f} m "
                   f"(body {row['seam_jump_body_m']:.3f}; data {row['data_seam_jump_m']:.3f}; own next step "
-                  f"{row['generated_step_m']:.3f}; to data {row['first_frame_to_data_m']:.3f}), jerk peak "
+                  f"{row['generated_step_m']:.3f}; to data {row['first_frame_to_data_m']:.3f}), joint speed "
+                  f"{row['joint_speed_m']:.4f} (data {row['data_joint_speed_m']:.4f}), jerk peak "
                   f"{row['seam_jerk_peak']:.3f} (data {row['data_seam_jerk_peak']:.3f}, mean {row['data_mean_jerk']:.3f}), "
                   f"FID_k {row['fid_k']:.2f} FID_g {row['fid_g']:.2f}, partner {row['median_partner_hip_distance_m']:.2f} m "
                   f"(data {row['data_median_partner_hip_distance_m']:.2f}), pen {row['penetration_share']:.3f}, "

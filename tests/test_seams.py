@@ -70,5 +70,9 @@ def test_bad_seams_are_clear_errors():
         seams.pelvis_seam_jump(clip, FRAMES)
     with pytest.raises(ValueError, match="at most half = 8 fits"):
         seams.seam_jerk_window(clip, SEAM, 9)
+    assert seams.fitting_half(FRAMES, SEAM) == 8 and seams.fitting_half(16, 5) == 3 and seams.fitting_half(40, 10) == 8
+    seams.seam_jerk_window(jnp.zeros((16, 22, 3)), 5, seams.fitting_half(16, 5))  # what fits, fits
+    with pytest.raises(ValueError, match="no jerk window fits seam 1"):
+        seams.fitting_half(FRAMES, 1)
     with pytest.raises(ValueError, match=r"positions must be \[..., frames >= 2, 22, 3\]"):
         seams.body_seam_jump(jnp.zeros((FRAMES, 21, 3)), SEAM)

@@ -88,6 +88,15 @@ def seam_jerk_window(positions: jax.Array, seam: int, half: int = SEAM_HALF) -> 
     return curve[..., first : last + 1]
 
 
+def fitting_half(frames: int, seam: int, half: int = SEAM_HALF) -> int:
+    """The largest jerk window half-width ``<= half`` that fits a ``frames``-frame window with
+    its seam at ``seam`` (short prefixes or windows get a narrower window); ValueError if none."""
+    fits = min(half, seam - 2, frames - 4 - (seam - 2))
+    if fits < 0:
+        raise ValueError(f"seam_jerk_window: no jerk window fits seam {seam} in {frames} frames (needs 2 <= seam <= frames - 2)")
+    return fits
+
+
 @partial(jax.jit, static_argnames=("seam", "half"))
 def seam_scores(positions: jax.Array, seam: int, half: int = SEAM_HALF) -> dict:
     """All per-sequence seam numbers of ``[..., F, 22, 3]``: ``pelvis_jump [...]``,
@@ -124,6 +133,7 @@ def summarize(scores: dict, weight: np.ndarray | None = None) -> dict:
 __all__ = [
     "SEAM_HALF",
     "body_seam_jump",
+    "fitting_half",
     "pelvis_seam_jump",
     "seam_jerk_window",
     "seam_scores",

@@ -1,4 +1,4 @@
-"""Speed of the planner's environment and of scene clips on this CPU (issue 4, item 5).
+"""Speed of the planner's environment and of scene clips on this CPU.
 
     python -m benchmarks.env [--model PATH] [--envs 1 8 32] [--characters 4 16 64] [--ddim-steps 20]
 
@@ -11,7 +11,7 @@ Environment: ``reset``'s bank is drawn with ``env.generate_bank`` (``--bank`` wi
 ``r_smooth``'s sigma^2 is ``env.data_seam_sigma2`` on a few real windows (the cached duet
 dataset; a constant when the data is missing). For each batch size, ``jit(vmap(env.step))`` is
 compiled ahead of time (its compile time reported apart), run once to warm up, then timed over
-``--steps`` steps (a step slower than ``LONG_S`` is its own average: no more are run).
+``--timed-steps`` steps (a step slower than ``LONG_S`` is its own average: no more are run).
 
 Scene clip: a scene of N characters whose windows are bank windows placed on the start grid
 (everyone observed), one ``jit(scene.scene_clip)`` under random re-groupings, compiled ahead,
@@ -30,6 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mcia.data.dataset import cache_field, source_field
+from mcia.interaction.space import SpaceConfig
+
 LONG_S = 20.0  # a call this slow is timed once: repeating it only costs minutes
 SIGMA2_FALLBACK = 1.0e3  # (m/s^2)^2, when no real window is at hand (timings do not depend on it)
 
@@ -39,18 +42,17 @@ class BenchConfig:
     """Mirrored one to one on the command line."""
 
     model: str = ""  # a model.msgpack; empty: built-in, else fallback_model, else random
-    fallback_model: str = "runs/salsa_w256/model.msgpack"
-    envs: tuple[int, ...] = (1, 8, 32)
-    characters: tuple[int, ...] = (4, 16, 64)
-    steps: int = 2  # timed environment steps per batch size (after one warm-up step)
+    fallback_model: str = "runs/salsa_w256/model.msgpack"  # used when there is no built-in model
+    envs: tuple[int, ...] = (1, 8, 32)  # environment batch sizes
+    characters: tuple[int, ...] = (4, 16, 64)  # scene sizes
+    timed_steps: int = 2  # timed environment steps per batch size (after one warm-up step)
     scene_repeats: int = 1  # timed scene clips per size (after one warm-up clip)
-    ddim_steps: int = 20  # SamplerConfig's default, as experiments.generate uses
-    order: str = "sequential"  # or parallel
-    bank: int = 8
-    data_dir: str = "../shared/data/cmu_duets"
-    data_cache: str = "data"
-    sigma_windows: int = 32
-    seed: int = 0
+    space: SpaceConfig = SpaceConfig()  # the interaction space (generation's: 20 DDIM steps)
+    bank: int = 8  # first-clip windows of the environment
+    data: str = source_field()  # source data for the sigma^2 of r_smooth
+    cache: str = cache_field()  # dataset cache directory
+    sigma_windows: int = 32  # real windows sigma^2 is measured on
+    seed: int = 0  # PRNG seed (same seed, same result)
 
 
 def choose_model(config: BenchConfig):
@@ -74,7 +76,7 @@ def seam_sigma2(config: BenchConfig, seam: int) -> tuple[float, str]:
     from mcia.interaction.env import data_seam_sigma2
 
     try:
-        data, _, _ = prepare(DatasetConfig(bvh_dir=config.data_dir, out=config.data_cache))
+        data, _, _ = prepare(DatasetConfig(bvh_dir=config.data, cache=config.cache))
     except (OSError, ValueError) as e:
         return SIGMA2_FALLBACK, f"constant (no data: {str(e).splitlines()[0][:80]})"
     windows = data.test if len(data.test) else data.train
@@ -121,7 +123,7 @@ def env_point(env, params, batch: int, config: BenchConfig) -> dict:
         jax.block_until_ready(out)
         carry["state"] = out[1]
 
-    seconds, timed = timed_calls(one_step, config.steps)
+    seconds, timed = timed_calls(one_step, config.timed_steps)
     return {"envs": batch, "compile_s": round(compile_s, 2), "step_s": round(seconds, 3), "steps_timed": timed,
             "env_steps_per_s": round(batch / seconds, 3)}
 
@@ -142,7 +144,7 @@ def placed_scene(characters: int, bank, space, seed: int):
     return scene._replace(window=window, observed=scene.real)
 
 
-def scene_point(apply, net, bank, characters: int, space, config: BenchConfig) -> dict:
+def scene_point(net, bank, characters: int, space, config: BenchConfig) -> dict:
     """Compile and time one ``jit(scene_clip)`` for a scene of ``characters``."""
     import jax
 
@@ -151,7 +153,7 @@ def scene_point(apply, net, bank, characters: int, space, config: BenchConfig) -
     scene = placed_scene(characters, bank, space, config.seed)
     key = jax.random.PRNGKey(config.seed + characters)
     actions = SC.random_policy(key, scene)
-    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(apply, n, k, s, a, space))
+    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(n, k, s, a, space))
     t = time.perf_counter()
     compiled = clip.lower(net, key, scene, actions).compile()
     compile_s = time.perf_counter() - t
@@ -171,27 +173,26 @@ def main(argv: list[str] | None = None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from mcia.diffusion.sampler import SamplerConfig
     from mcia.interaction import env as E
-    from mcia.interaction.space import SpaceConfig, net_from_model
+    from mcia.interaction import scene as SC
 
     name, model = choose_model(config)
     print(f"model: {name} (width {model.config.width}, {model.config.blocks} blocks); "
           f"device: {jax.devices()[0].platform}", flush=True)
-    apply, net = net_from_model(model)
-    space = SpaceConfig(order=config.order, sampler=SamplerConfig(num_steps=config.ddim_steps))
+    net = model.net()
+    space = config.space
     if space.window > model.config.max_frames:
         raise ValueError(f"window {space.window} frames is longer than the model's max_frames "
                          f"{model.config.max_frames}")
 
     t = time.perf_counter()
-    bank = jax.block_until_ready(E.generate_bank(apply, net, jax.random.PRNGKey(config.seed), config.bank, space))
+    bank = jax.block_until_ready(E.generate_bank(net, jax.random.PRNGKey(config.seed), config.bank, space))
     bank_s = time.perf_counter() - t
     sigma2, sigma_source = seam_sigma2(config, space.observed)
     print(f"bank: {config.bank} windows in {bank_s:.1f} s (compile included); r_smooth sigma^2 {sigma2:.4g} "
           f"from {sigma_source}", flush=True)
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(sigma2), pair_distance=jnp.float32(2.5))
-    env = E.InteractionEnv(apply, space)
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(sigma2))
+    env = E.InteractionEnv(E.EnvConfig(space=space, pair_distance=SC.PAIR_SPACING))
 
     result: dict = {}
     for batch in config.envs:
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> dict:
         result[f"env_steps_per_s_{batch}"] = point["env_steps_per_s"]
         result[f"env_compile_s_{batch}"] = point["compile_s"]
     for n in config.characters:
-        point = scene_point(apply, net, bank, n, space, config)
+        point = scene_point(net, bank, n, space, config)
         print(f"scene N={n} ({point['units']} units): compile {point['compile_s']} s, one clip {point['clip_s']} s "
               f"({point['clips_timed']} timed)", flush=True)
         result[f"scene_clip_s_{n}"] = point["clip_s"]
@@ -210,8 +211,8 @@ def main(argv: list[str] | None = None) -> dict:
         result["scene_clip_ratio_64_16"] = round(result["scene_clip_s_64"] / result["scene_clip_s_16"], 2)
     result.update({
         "model": name,
-        "ddim_steps": config.ddim_steps,
-        "order": config.order,
+        "ddim_steps": space.sampler.num_steps,
+        "order": space.order,
         "window": space.window,
         "observed": space.observed,
         "bank": config.bank,

@@ -40,6 +40,8 @@ from typing import Optional
 
 import numpy as np
 
+from mcia.diffusion.sampler import SamplerConfig
+
 # Each candidate: (name, extra XLA_FLAGS, extra arguments: a command prefix such as taskset,
 # and/or worker flags starting with --). Flag names checked against this jaxlib (0.10.2) with
 # `strings libjax_common.so | grep xla_cpu_`; each was also checked to be accepted (an unknown
@@ -67,20 +69,19 @@ class BenchConfig:
     """Mirrored one to one on the command line."""
 
     model: Optional[str] = None  # a model.msgpack for the "default" row; None = built-in if present
-    batches: tuple[int, ...] = (1, 8, 32)
-    intergen_batches: tuple[int, ...] = (1, 8)
-    steps: int = 20  # DDIM steps (SamplerConfig's default)
+    batches: tuple[int, ...] = (1, 8, 32)  # batch sizes of the default model
+    intergen_batches: tuple[int, ...] = (1, 8)  # batch sizes of the InterGen-sized model
+    sampler: SamplerConfig = SamplerConfig()  # the sampler timed (its DDIM steps, CFG scale)
     frames: int = 40  # window length (the default model's training window)
-    cfg_scale: float = 1.0
     repeats: int = 2  # timed runs per point (best is reported)
-    matmul_size: int = 2048
-    sweep: bool = True
-    sweep_repeats: int = 2
-    sweep_timeout_s: int = 120
+    matmul_size: int = 2048  # side of the reference float32 matmul
+    sweep: bool = True  # also time XLA CPU options, each in a fresh process
+    sweep_repeats: int = 2  # timed runs per XLA option
+    sweep_timeout_s: int = 120  # seconds an XLA option may take before it is skipped
     shapes: bool = True  # print the matmul shapes of the default model at batch 8
     worker: bool = False  # internal: one sweep point, prints a JSON line
     shard: bool = False  # internal (worker): split the batch over all host devices
-    seed: int = 0
+    seed: int = 0  # PRNG seed (same seed, same result)
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -148,9 +149,8 @@ def sampler_point(model, batch: int, config: BenchConfig, repeats: int, keep_com
 
     from mcia.diffusion import pretrained
     from mcia.diffusion.denoiser import flops_per_forward
-    from mcia.diffusion.sampler import SamplerConfig
 
-    sampler = SamplerConfig(num_steps=config.steps, cfg_scale=config.cfg_scale)
+    sampler = config.sampler
     keys = jax.random.split(jax.random.PRNGKey(config.seed), batch)
     shape = (batch, 2, config.frames, model.config.feature_dim)
     observed, mask = jnp.zeros(shape), jnp.zeros(shape[:-1] + (1,))
@@ -171,7 +171,7 @@ def sampler_point(model, batch: int, config: BenchConfig, repeats: int, keep_com
             break
     seconds = min(times)
     calls = 2 if config.cfg_scale != 1.0 else 1
-    flops = flops_per_forward(model.config, config.frames) * config.steps * batch * calls
+    flops = flops_per_forward(model.config, config.frames) * config.sampler.num_steps * batch * calls
     point = {
         "batch": batch,
         "compile_s": round(compile_s, 2),
@@ -204,8 +204,8 @@ def run_sweep(config: BenchConfig) -> list[dict]:
     """One subprocess per candidate; windows/s of the default model at batch 8."""
     rows = []
     base_flags = os.environ.get("XLA_FLAGS", "")
-    argv = ["--worker", "--steps", str(config.steps), "--frames", str(config.frames),
-            "--cfg-scale", str(config.cfg_scale), "--repeats", str(config.sweep_repeats),
+    argv = ["--worker", "--ddim-steps", str(config.sampler.num_steps), "--frames", str(config.frames),
+            "--cfg-scale", str(config.sampler.cfg_scale), "--repeats", str(config.sweep_repeats),
             "--matmul-size", str(config.matmul_size)]
     if config.model:
         argv += ["--model", config.model]
@@ -246,7 +246,7 @@ def worker(config: BenchConfig) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     from mcia.cli import parse_config
 
-    config = parse_config(BenchConfig, argv, description=__doc__)
+    config = parse_config(BenchConfig, argv, description=__doc__, aliases={"steps": "ddim-steps"})
     if config.worker:
         result = worker(config)
         print(json.dumps(result))
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     start = time.time()
     print(f"jax {jax.__version__}, {os.cpu_count()} CPUs, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, "
-          f"{config.steps} DDIM steps, {config.frames} frames, cfg_scale {config.cfg_scale}", flush=True)
+          f"{config.sampler.num_steps} DDIM steps, {config.frames} frames, cfg_scale {config.sampler.cfg_scale}", flush=True)
     matmul_before = matmul_gflops(config.matmul_size)
     print(f"matmul {config.matmul_size}²: JAX {matmul_before['jax']:.1f} GFLOP/s, numpy {matmul_before['numpy']:.1f} GFLOP/s",
           flush=True)
@@ -302,7 +302,7 @@ def main(argv: list[str] | None = None) -> dict:
     summary: dict = {
         "jax_matmul_gflops": round(reference["jax"], 1),
         "numpy_matmul_gflops": round(reference["numpy"], 1),
-        "steps": config.steps,
+        "steps": config.sampler.num_steps,
         "frames": config.frames,
         "default_model": name,
     }

@@ -1,4 +1,4 @@
-"""Throughput against the device count (issue 7): environments and scene units split over a mesh.
+"""Throughput against the device count: environments and scene units split over a mesh.
 
     python -m benchmarks.scaling [--devices 1 2 4] [--tiny] [--envs 8] [--characters 16] [--ddim-steps 2]
 
@@ -13,7 +13,7 @@ on a mesh of ``n`` devices (``mcia.sharding.make_mesh``):
   start grid, as in ``benchmarks.env``) with its planning units split over the mesh.
 
 Each program is compiled ahead of time (``compile_s``, reported apart), called once to warm up,
-then timed over ``--steps`` steps / ``--scene-repeats`` clips. The model: the built-in one
+then timed over ``--timed-steps`` steps / ``--scene-repeats`` clips. The model: the built-in one
 (``pretrained.load_default()``), or with ``--tiny`` a width-32 random one (a smoke test).
 
 Forced host devices on a CPU share the same cores: on a 2-core machine no speed-up is expected,
@@ -25,12 +25,16 @@ Prints a table and, last, one JSON line: ``devices``, ``env_steps_per_s``, ``sce
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+
+from mcia.diffusion.sampler import SamplerConfig
+from mcia.interaction.space import SpaceConfig
 
 FORCE_FLAG = "--xla_force_host_platform_device_count"
 
@@ -39,24 +43,22 @@ FORCE_FLAG = "--xla_force_host_platform_device_count"
 class ScalingConfig:
     """Mirrored one to one on the command line."""
 
-    devices: tuple[int, ...] = (1, 2, 4)
+    devices: tuple[int, ...] = (1, 2, 4)  # device counts to compare, each in a fresh process
     tiny: bool = False  # a width-32 random model instead of the built-in one
     envs: int = 8  # a multiple of every device count
     characters: int = 16  # 4 planning units
-    ddim_steps: int = 2
-    steps: int = 2  # timed environment steps (after one warm-up step)
+    timed_steps: int = 2  # timed environment steps (after one warm-up step)
     scene_repeats: int = 2  # timed scene clips (after one warm-up clip)
-    order: str = "sequential"  # or parallel
-    bank: int = 4
-    seed: int = 0
+    # The interaction space at 2 DDIM steps: the scaling, not the sampler, is measured
+    space: SpaceConfig = SpaceConfig(sampler=SamplerConfig(num_steps=2))
+    bank: int = 4  # first-clip windows of the environment
+    seed: int = 0  # PRNG seed (same seed, same result)
     worker: int = 0  # internal: measure here on this many devices and print one JSON line
 
 
 def _model(config: ScalingConfig):
-    """(description, apply, net, SpaceConfig)."""
+    """(description, net, SpaceConfig)."""
     from mcia.diffusion import pretrained
-    from mcia.diffusion.sampler import SamplerConfig
-    from mcia.interaction.space import SpaceConfig, net_from_model
 
     if config.tiny:
         from benchmarks.sampler import random_model
@@ -64,14 +66,9 @@ def _model(config: ScalingConfig):
 
         model = random_model(DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1,
                                             dropout=0.0))
-        space = SpaceConfig(observed=4, new=6, order=config.order, sampler=SamplerConfig(num_steps=config.ddim_steps))
-        name = "tiny random (width 32, 1 block)"
-    else:
-        model = pretrained.load_default()
-        space = SpaceConfig(order=config.order, sampler=SamplerConfig(num_steps=config.ddim_steps))
-        name = f"built-in (width {model.config.width}, {model.config.blocks} blocks)"
-    apply, net = net_from_model(model)
-    return name, apply, net, space
+        return "tiny random (width 32, 1 block)", model.net(), dataclasses.replace(config.space, observed=4, new=6)
+    model = pretrained.load_default()
+    return f"built-in (width {model.config.width}, {model.config.blocks} blocks)", model.net(), config.space
 
 
 def _timed(fn, repeats: int) -> float:
@@ -95,10 +92,10 @@ def measure(config: ScalingConfig, devices: int) -> dict:
 
     mesh = sharding.make_mesh(devices)
     sharding.check_divisible(config.envs, mesh, "--envs")
-    name, apply, net, space = _model(config)
-    bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed), config.bank, space)
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1.0), pair_distance=jnp.float32(2.5))
-    env = E.InteractionEnv(apply, space)
+    name, net, space = _model(config)
+    bank = E.generate_bank(net, jax.random.PRNGKey(config.seed), config.bank, space)
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1.0))
+    env = E.InteractionEnv(E.EnvConfig(space=space, pair_distance=SC.PAIR_SPACING))
     params = sharding.replicate(params, mesh)
 
     k_reset, k_run = jax.random.split(jax.random.PRNGKey(config.seed))
@@ -121,12 +118,12 @@ def measure(config: ScalingConfig, devices: int) -> dict:
         out = jax.block_until_ready(compiled_step(keys, carry["states"], actions, params))
         carry["states"] = out[1]
 
-    step_s = _timed(one_step, config.steps)
+    step_s = _timed(one_step, config.timed_steps)
 
     scene = placed_scene(config.characters, bank, space, config.seed)
     key = jax.random.PRNGKey(config.seed + 1)
     scene_actions = SC.random_policy(key, scene)
-    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(apply, n, k, s, a, space, mesh=mesh))
+    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(n, k, s, a, space, mesh=mesh))
     t = time.perf_counter()
     compiled_clip = clip.lower(params.net, key, scene, scene_actions).compile()
     scene_compile = time.perf_counter() - t
@@ -143,16 +140,10 @@ def measure(config: ScalingConfig, devices: int) -> dict:
 
 
 def _worker_argv(config: ScalingConfig, devices: int) -> list[str]:
-    argv = [sys.executable, "-m", "benchmarks.scaling", "--worker", str(devices)]
-    for key, value in asdict(config).items():
-        if key in ("worker", "devices"):
-            continue
-        flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
-            argv.append(flag if value else "--no-" + flag[2:])
-        else:
-            argv += [flag, str(value)]
-    return argv
+    from mcia.cli import command_flags
+
+    worker = dataclasses.replace(config, devices=ScalingConfig.devices, worker=devices)
+    return [sys.executable, "-m", "benchmarks.scaling"] + [a for flag in command_flags(worker) for a in flag.split()]
 
 
 def run_worker(config: ScalingConfig, devices: int) -> dict:
@@ -180,8 +171,8 @@ def main(argv: list[str] | None = None) -> dict:
     bad = [n for n in config.devices if config.envs % n]
     if bad:
         raise ValueError(f"--envs {config.envs} is not divisible by the device count(s) {bad}")
-    print(f"{config.envs} environments, a scene of {config.characters} characters, {config.ddim_steps} DDIM steps, "
-          f"{config.order} order; each device count in a fresh process", flush=True)
+    print(f"{config.envs} environments, a scene of {config.characters} characters, {config.space.sampler.num_steps} DDIM steps, "
+          f"{config.space.order} order; each device count in a fresh process", flush=True)
     print(f"{'devices':>7} {'env steps/s':>12} {'scene clips/s':>14} {'compile s':>10}", flush=True)
     points = []
     for n in config.devices:
@@ -208,8 +199,8 @@ def main(argv: list[str] | None = None) -> dict:
         "envs": config.envs,
         "characters": config.characters,
         "units": points[0]["units"],
-        "ddim_steps": config.ddim_steps,
-        "order": config.order,
+        "ddim_steps": config.space.sampler.num_steps,
+        "order": config.space.order,
         "note": note,
     }
     print(json.dumps(result))

@@ -27,7 +27,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -35,43 +35,42 @@ import numpy as np
 
 from mcia import viz
 from mcia.cli import parse_config, run_main
+from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import episodes as EV
+from mcia.evaluation.methods import data_jerk_for, fmt, policy_for, run_method, space_for
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
-from mcia.interaction.space import net_from_model
-
-from experiments.evaluate import data_jerk_for, fmt, keyframes, policy_for, run_method, space_for
-from experiments.generate import partner_groups
+from mcia.interaction.space import SpaceConfig
 
 DEFAULT_FIGHTING_MODEL = Path(pretrained.DEFAULT_MODEL_PATH).parents[1] / "fighting" / "model.msgpack"
+ROWS = ("adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting")
+Row = Literal["adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting"]
 
 
 @dataclasses.dataclass(frozen=True)
 class ApplicationsConfig:
-    out: str = "out/applications"
-    seeds: int = 8
+    out: str = "out/applications"  # output directory
+    seeds: int = 8  # episodes per row
     clips: int = 6  # clips per episode, the first included
-    planner: str = "learned"
-    model: str = str(pretrained.DEFAULT_MODEL_PATH)
-    fighting_model: str = str(DEFAULT_FIGHTING_MODEL)
-    rows: tuple[str, ...] = ("adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting")
-    start_characters: int = 4
-    max_characters: int = 12
-    transfer_characters: int = 16
-    data_dir: Optional[str] = None
-    cache_dir: str = "data"
-    ddim_steps: int = 8
-    guidance_scale: float = 10.0
-    acc_weight: float = 0.0
-    tau: float = 1.0
-    spacing: float = 2.5
-    seed: int = 0
+    planner: str = "learned"  # the shipped planner, or a planner checkpoint
+    model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the two-character (dance) model
+    fighting_model: str = str(DEFAULT_FIGHTING_MODEL)  # the second model, for the transfer row
+    rows: tuple[Row, ...] = ROWS  # rows to run
+    start_characters: int = 4  # adding_characters: characters at the start
+    max_characters: int = 12  # adding_characters: characters at the end (the capacity)
+    transfer_characters: int = 16  # transfer_fighting: characters
+    # Source data for the data's mean jerk; "" = the model's training data
+    data: str = ""
+    cache: str = cache_field()  # dataset cache directory
+    space: SpaceConfig = E.PLANNING_SPACE  # the space the planner was trained in
+    spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
+    seed: int = 0  # PRNG seed of the episodes (same seed, same result)
 
     def __post_init__(self):
-        known = {"adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting"}
-        if set(self.rows) - known:
-            raise ValueError(f"--rows: unknown {sorted(set(self.rows) - known)}; known: {sorted(known)}")
+        unknown = sorted(set(self.rows) - set(ROWS))
+        if unknown:
+            raise ValueError(f"--rows: unknown {unknown}; known: {list(ROWS)}")
         if self.start_characters % 2 or self.max_characters % 4 or self.max_characters <= self.start_characters:
             raise ValueError("--start-characters must be even and below --max-characters, a multiple of 4")
 
@@ -79,12 +78,12 @@ class ApplicationsConfig:
 # ----------------------------------------------------------------------------- adding characters
 
 
-def adding_episode(apply, net, key, config, space, bank, clip_fn):
+def adding_episode(net, key, config, space, bank, start_fn, clip_fn):
     """One episode in which a pair joins after every clip. -> (positions [T, C, w, 22, 3],
     partner [T, C], real per clip [T, C])."""
     capacity = config.max_characters
     k_start, key = jax.random.split(key)
-    scene, first = SC.start_scene(apply, net, k_start, config.start_characters, space, capacity, config.spacing)
+    scene, first = start_fn(net, k_start, config.start_characters, space, capacity, config.spacing)
     yaw_grid, origin_grid = SC.placement_frames(capacity, capacity, config.spacing, key=jax.random.fold_in(key, 7))
     # The start scene centres the grid on its first pairs; newcomers take the next grid spots.
     shift = origin_grid[: config.start_characters // 2].mean(axis=0)
@@ -105,16 +104,17 @@ def adding_episode(apply, net, key, config, space, bank, clip_fn):
     return jnp.stack(positions), jnp.stack(partners), jnp.stack(reals)
 
 
-def run_adding(apply, net, config, policy, space, keys):
+def run_adding(net, config, policy, space, keys):
     """The adding_characters row: seeds one after another (units are re-formed on the host);
     each clip is a one-clip ``rollout``, compiled once (the capacity fixes every shape)."""
-    bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed + 77), 16, space)
-    clip_fn = jax.jit(lambda n, k, s: SC.rollout(apply, n, k, s, 1, policy, space))
+    bank = E.generate_bank(net, jax.random.PRNGKey(config.seed + 77), 16, space)
+    start_fn = jax.jit(SC.start_scene, static_argnums=(2, 3, 4, 5))
+    clip_fn = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 1, policy, space))
     metrics_fn = jax.jit(EV.episode_metrics)
     all_metrics, first_episode = [], None
     t0 = time.time()
     for i, k in enumerate(keys):
-        pos, partner, real = adding_episode(apply, net, k, config, space, bank, clip_fn)
+        pos, partner, real = adding_episode(net, k, config, space, bank, start_fn, clip_fn)
         all_metrics.append(metrics_fn(pos, partner, real))
         if i == 0:
             first_episode = (pos, partner, real)
@@ -128,7 +128,7 @@ def adding_figure(episode, out: Path) -> Path:
     t, c, w = pos.shape[:3]
     final = real[-1] > 0
     world = np.moveaxis(pos, 1, 0).reshape(c, t * w, 22, 3)[final]
-    groups = partner_groups(partner[:, final], w)
+    groups = viz.partner_groups(partner[:, final], w)
     joined = np.nonzero(final & (real[1] > 0) & ~(real[0] > 0))[0]
     seam = w  # the first newcomers appear in clip 1
     frames = [seam, seam + 8, seam + 16, seam + 24, seam + 36, seam + 48]
@@ -160,32 +160,32 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     model = pretrained.load_model(config.model)
-    apply, net = net_from_model(model)
-    data_jerk, _ = data_jerk_for(model, config.data_dir, config.cache_dir)
+    net = model.net()
+    data_jerk, _ = data_jerk_for(model, config.data, config.cache)
     policy = policy_for("learned_planner", config.planner)
-    space = space_for("learned_planner", config)
+    space = space_for("learned_planner", config.space)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
     rows, timing, notes = [], {}, []
 
-    def batched_row(name, apply_, net_, n, jerk, figure):
-        metrics, episodes, compile_s, run_s = run_method(apply_, net_, "learned_planner", n, config, policy, keys,
-                                                         None, keep_episodes=True)
+    def batched_row(name, net_, n, jerk, figure):
+        metrics, episodes, compile_s, run_s = run_method(net_, "learned_planner", n, config.clips, config.space,
+                                                         config.spacing, policy, keys, None, keep_episodes=True)
         row = {"method": name, "characters": n, **EV.summarize(metrics, jerk), "compile_s": round(compile_s, 1)}
-        keyframes(episodes, name.replace("_", " "), out / figure)
+        viz.transition_keyframes(episodes, name.replace("_", " "), out / figure)
         timing[name] = round(run_s / config.seeds, 3)
         return row
 
     for name in config.rows:
         t0 = time.time()
         if name == "adding_characters":
-            metrics, episode, run_s = run_adding(apply, net, config, policy, space, keys)
+            metrics, episode, run_s = run_adding(net, config, policy, space, keys)
             rows.append({"method": name, "characters": config.max_characters,
                          "start_characters": config.start_characters, **EV.summarize(metrics, data_jerk)})
             adding_figure(episode, out / "adding_characters_keyframes.png")
             timing[name] = round(run_s / config.seeds, 3)
         elif name.startswith("large_scene_"):
             n = int(name.rsplit("_", 1)[1])
-            rows.append(batched_row(name, apply, net, n, data_jerk, f"{name}_keyframes.png"))
+            rows.append(batched_row(name, net, n, data_jerk, f"{name}_keyframes.png"))
         elif name == "transfer_fighting":
             path = Path(config.fighting_model)
             if not path.is_file():
@@ -193,9 +193,8 @@ def main(argv: list[str] | None = None) -> dict:
                              "unavailable": f"no fighting model at {path} (train one: see mcia/assets/fighting/TRAINING.md)"})
                 continue
             fighting = pretrained.load_model(path)
-            f_apply, f_net = net_from_model(fighting)
-            f_jerk, f_data = data_jerk_for(fighting, None, config.cache_dir)
-            row = batched_row(name, f_apply, f_net, config.transfer_characters, f_jerk, f"{name}_keyframes.png")
+            f_jerk, f_data = data_jerk_for(fighting, "", config.cache)
+            row = batched_row(name, fighting.net(), config.transfer_characters, f_jerk, f"{name}_keyframes.png")
             row["model"] = str(path)
             row["motion_type"] = fighting.motion_types[0]
             rows.append(row)
@@ -207,7 +206,7 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{name:18s} N={r['characters']:3d}: TS {r['TS']:.4f} AUJ {r['AUJ']:.3f} HD {r['HD']:.3f} ± "
                   f"{r['HD_std']:.3f} close {100 * r['non_partner_close_share']:.3f} % ({time.time() - t0:.0f} s)",
                   flush=True)
-    notes = [f"Seeds {config.seeds}, {config.clips} clips an episode, {config.ddim_steps} DDIM steps, the learned "
+    notes = [f"Seeds {config.seeds}, {config.clips} clips an episode, {config.space.sampler.num_steps} DDIM steps, the learned "
              f"planner (`{config.planner}`); dance rows against the salsa data's mean jerk {data_jerk:.4f}. "
              f"adding_characters: {config.start_characters} characters at the start, a pair joins after every clip up "
              f"to {config.max_characters} (metrics over the frames each character is in the scene)."] + notes

@@ -15,6 +15,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -25,84 +26,47 @@ from mcia.cli import parse_config, run_main
 from mcia.data.export import write_smpl_bvh
 from mcia.data.skeleton import FPS
 from mcia.diffusion import pretrained
-from mcia.diffusion.sampler import SamplerConfig
 from mcia.evaluation import scene_metrics as sm
 from mcia.interaction import scene as SC
-from mcia.interaction.space import SpaceConfig, net_from_model
+from mcia.interaction.space import SpaceConfig
+from mcia.planner import policy_by_name
 
 
 @dataclasses.dataclass(frozen=True)
 class GenerateConfig:
-    characters: int = 8
-    clips: int = 6
-    seed: int = 0
+    characters: int = 8  # characters in the scene
+    clips: int = 6  # clips of one second, the first included
+    seed: int = 0  # PRNG seed (same seed, same scene)
     planner: str = "learned"  # learned (the built-in planner), random, keep (partners never change), or a path
     matchings_only: bool = False  # random planner: only the three perfect matchings
-    model: str = str(pretrained.DEFAULT_MODEL_PATH)
-    out: str = "out/generate"
-    spacing: float = 2.5  # metres between neighbouring pairs at the start
-    facing: str = "random"  # random, centre or same
-    order: str = "sequential"  # sequential (the paper's) or parallel
-    guidance: bool = True
-    guidance_scale: float = 10.0
-    acc_weight: float = 0.0
-    tau: float = 1.0
-    ddim_steps: int = 20
-    video: str = "gif"
-    bvh: bool = True
+    model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the two-character model
+    out: str = "out/generate"  # output directory
+    spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
+    facing: Literal["random", "centre", "same"] = "random"  # how the pairs face at the start
+    space: SpaceConfig = SpaceConfig()
+    video: Literal["gif", "mp4"] = "gif"  # animation format
+    bvh: bool = True  # one BVH file per character
 
-
-def space_config(config: GenerateConfig) -> SpaceConfig:
-    return SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale, guidance=config.guidance,
-                       acc_weight=config.acc_weight,
-                       order=config.order, sampler=SamplerConfig(num_steps=config.ddim_steps))
-
-
-def make_policy(config: GenerateConfig):
-    if config.planner == "random":
-        return lambda k, s: SC.random_policy(k, s, config.matchings_only)
-    if config.planner == "keep":
-        return SC.keep_policy
-    from mcia.planner import DEFAULT_PLANNER_PATH
-
-    path = DEFAULT_PLANNER_PATH if config.planner == "learned" else Path(config.planner)
-    if not path.is_file():
-        raise ValueError(f"--planner {config.planner!r}: not 'learned', 'random', 'keep' or a planner checkpoint file")
-    from mcia import checkpoint
-
-    _, meta = checkpoint.load(path)
-    if meta.get("kind") != "planner":
-        raise ValueError(f"{path}: not a planner checkpoint (kind {meta.get('kind')!r})")
-    from mcia.planner import load_policy  # trained planners come from experiments.ppo
-
-    return load_policy(path)
-
-
-def partner_groups(partner: np.ndarray, frames_per_clip: int) -> np.ndarray:
-    """Per-frame pair ids ``[F, N]`` for the animation (-1 single) from per-clip partners ``[T, N]``."""
-    idx = np.arange(partner.shape[1])
-    ids = np.where(partner >= 0, np.minimum(idx[None], partner), -1)
-    return np.repeat(ids, frames_per_clip, axis=0)
+    def __post_init__(self):
+        if self.characters < 2:
+            raise ValueError(f"--characters must be at least 2, got {self.characters}")
+        if self.clips < 1:
+            raise ValueError(f"--clips must be at least 1, got {self.clips}")
 
 
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(GenerateConfig, argv, description=__doc__)
-    if config.characters < 2:
-        raise ValueError(f"--characters must be at least 2, got {config.characters}")
-    if config.clips < 1:
-        raise ValueError(f"--clips must be at least 1, got {config.clips}")
-    policy = make_policy(config)
-    model = pretrained.load_model(config.model)
-    apply, net = net_from_model(model)
-    space = space_config(config)
+    policy = policy_by_name(config.planner, config.matchings_only)
+    net = pretrained.load_model(config.model).net()
+    space = config.space
     t0 = time.time()
     key = jax.random.PRNGKey(config.seed)
     k_start, k_roll = jax.random.split(key)
-    scene, first = SC.start_scene(apply, net, k_start, config.characters, space, spacing=config.spacing,
-                                  facing=config.facing)
+    start = jax.jit(SC.start_scene, static_argnums=(2, 3), static_argnames=("spacing", "facing"))
+    scene, first = start(net, k_start, config.characters, space, spacing=config.spacing, facing=config.facing)
     clips = [first]
     if config.clips > 1:
-        roll = jax.jit(lambda n, k, s: SC.rollout(apply, n, k, s, config.clips - 1, policy, space))
+        roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space))
         scene, rest = roll(net, k_roll, scene)
         clips.append(rest)
     positions = np.concatenate([np.asarray(c.positions) for c in clips])  # [T, C, w, 22, 3]
@@ -131,7 +95,7 @@ def main(argv: list[str] | None = None) -> dict:
     if config.bvh:
         for i in range(n):
             write_smpl_bvh(out / f"character_{i:03d}.bvh", world[i], fps=FPS)
-    groups = partner_groups(partner, frames_per_clip)
+    groups = viz.partner_groups(partner, frames_per_clip)
     viz.animate(world, out / f"scene.{config.video}", fps=FPS, groups=groups, stride=2 if n > 16 else 1)
     changed = np.nonzero((partner[1:] != partner[:-1]).any(axis=1))[0]
     seam = (int(changed[0]) + 1) * frames_per_clip if len(changed) else frames_per_clip // 2

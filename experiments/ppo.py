@@ -1,6 +1,10 @@
 """Train the transition planner with PPO on the interaction space (the main job).
 
-    python -m experiments.ppo [--out runs/ppo] [--num-updates 32] [--model PATH] [--devices N] ...
+    python -m experiments.ppo [--out runs/ppo] [--num-updates 40] [--model PATH] [--devices N] ...
+
+Every setting of ``PPOConfig`` (``--lr``, ``--envs``, ``--rollout-steps``, ...), of the environment
+(``--episode-clips``, ``--pair-distance``, ...) and of its interaction space (``--ddim-steps``,
+``--tau``, ``--guidance-scale``, ``--seam-blend``, ``--order``, ...) is a flag; ``--help`` lists them.
 
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
 checkpoint after every chunk of updates (run the same command again to resume), the planner
@@ -11,7 +15,7 @@ checkpoint after every chunk of updates (run the same command again to resume), 
 ``compile_seconds``.
 
 The environments are split over ``--devices`` devices (0: all of ``jax.devices()``, every host's
-when ``jax.distributed`` was started from the environment, see ``mcia.sharding``); ``num_envs``
+when ``jax.distributed`` was started from the environment, see ``mcia.sharding``); ``--envs``
 must be a multiple of the device count. A run may resume on another device count. With several
 hosts, every host runs the same command with the same ``--out`` on a shared filesystem; process 0
 writes the files.
@@ -32,67 +36,39 @@ import numpy as np
 from mcia import checkpoint, sharding
 from mcia.cli import parse_config, run_main
 from mcia.diffusion import pretrained
-from mcia.diffusion.sampler import SamplerConfig
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
-from mcia.interaction.space import SpaceConfig, net_from_model
 from mcia.planner import ppo
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any training seed
 # What a resumed run may change: how long it trains, its evaluation, where it lives, on how many
 # devices (sharding moves the values, it does not change them).
-RESUMABLE_FIELDS = ("num_updates", "eval_episodes", "out", "devices")
+RESUMABLE_FIELDS = (("ppo", "num_updates"), ("eval_episodes",), ("out",), ("devices",))
+POLICIES = ("learned", "random", "keep_partners", "learned_sampled")
 
 
 @dataclasses.dataclass(frozen=True)
 class MainConfig:
-    out: str = "runs/ppo"
-    model: str = str(pretrained.DEFAULT_MODEL_PATH)
-    seed: int = 0
-    # PPO
-    num_envs: int = 8
-    num_steps: int = 6
-    num_updates: int = 40
-    update_epochs: int = 4
-    num_minibatches: int = 2
-    lr: float = 3e-3
-    gamma: float = 0.9
-    ent_coef: float = 0.003
-    hidden: int = 64
+    out: str = "runs/ppo"  # run directory (checkpoint, planner, curve, result); rerun to resume
+    model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the two-character model (the built-in salsa one)
+    seed: int = 0  # PRNG seed of training (evaluation keys are derived from it)
+    ppo: ppo.PPOConfig = ppo.PPOConfig()
+    env: E.EnvConfig = E.EnvConfig()
     chunk: int = 2  # updates per compiled call (progress and checkpoints in between)
-    # environment
-    episode_clips: int = 6
-    novelty_window: int = 3
-    pair_distance: float = 1.5
-    ddim_steps: int = 8
-    guidance_scale: float = 10.0
-    acc_weight: float = 0.0
-    tau: float = 1.0
-    bank_size: int = 32
-    matchings_only: bool = False
-    # evaluation
-    eval_episodes: int = 64
-    # devices the environments are split over (0: all available)
-    devices: int = 0
+    eval_episodes: int = 64  # episodes per policy in the final evaluation
+    devices: int = sharding.devices_field()  # devices the environments are split over (0: all available)
+
+    def __post_init__(self):
+        if self.ppo.num_updates < 1 or self.chunk < 1:
+            raise ValueError("--num-updates and --chunk must be at least 1")
+        if self.devices < 0:
+            raise ValueError(f"--devices must be 0 (all available) or a device count, got {self.devices}")
 
 
-def make_env(config: MainConfig, model):
-    apply, net = net_from_model(model)
-    space = SpaceConfig(tau=config.tau, guidance_scale=config.guidance_scale, acc_weight=config.acc_weight,
-                        sampler=SamplerConfig(num_steps=config.ddim_steps))
-    env = E.InteractionEnv(apply, space)
-    bank = E.generate_bank(apply, net, jax.random.PRNGKey(config.seed + 77), config.bank_size, space)
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1.0),
-                         pair_distance=jnp.float32(config.pair_distance), episode_clips=config.episode_clips,
-                         novelty_window=config.novelty_window, matchings_only=config.matchings_only)
-    sigma2 = E.calibrate_smooth_sigma2(env, params, jax.random.PRNGKey(config.seed + 78))
-    return env, params.replace(smooth_sigma2=jnp.float32(sigma2))
-
-
-def ppo_config(config: MainConfig) -> ppo.PPOConfig:
-    return ppo.PPOConfig(num_envs=config.num_envs, num_steps=config.num_steps, num_updates=config.num_updates,
-                         update_epochs=config.update_epochs, num_minibatches=config.num_minibatches, lr=config.lr,
-                         gamma=config.gamma, ent_coef=config.ent_coef, hidden=config.hidden)
+def make_env(config: MainConfig, model) -> tuple[E.InteractionEnv, E.EnvParams]:
+    env = E.InteractionEnv(config.env)
+    key = jax.random.PRNGKey
+    return env, E.make_params(env, model.net(), key(config.seed + 77), key(config.seed + 78))
 
 
 def keep_action(obs: E.Observation) -> jax.Array:
@@ -126,81 +102,93 @@ def write_curve(rows: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _without(values: dict, paths) -> dict:
+    """A config dict with the (nested) ``paths`` removed."""
+    out = json.loads(json.dumps(values))
+    for path in paths:
+        node = out
+        for name in path[:-1]:
+            node = node.get(name, {})
+        node.pop(path[-1], None)
+    return out
+
+
+def resume_or_init(trainer, config: MainConfig, ckpt: Path, mesh):
+    """-> (runner, curve rows): the checkpoint's state when ``ckpt`` exists (same configuration
+    but for ``RESUMABLE_FIELDS``), else a fresh one."""
+    runner = jax.jit(trainer.init)(jax.random.PRNGKey(config.seed))
+    if not ckpt.exists():
+        return runner, []
+    runner, meta = checkpoint.load(ckpt, runner)
+    if _without(meta.get("config", {}), RESUMABLE_FIELDS) != _without(dataclasses.asdict(config), RESUMABLE_FIELDS):
+        raise ValueError(f"{ckpt}: checkpoint of another configuration; use another --out")
+    print(f"resuming from {ckpt} at update {int(runner.update)}")
+    return ppo.place_runner(runner, mesh), meta["rows"]  # host arrays back onto the mesh
+
+
+def curve_rows(metrics: dict, n: int, env_steps_per_update: int) -> list[dict]:
+    """One row per update of a chunk's metrics ``{name: [n]}``."""
+    rows = []
+    for i in range(n):
+        row = {k: float(v[i]) for k, v in metrics.items()}
+        row["env_steps"] = int(row["update"]) * env_steps_per_update
+        rows.append(row)
+    return rows
+
+
+def checkpoint_step(runner, rows: list[dict], config: MainConfig, out: Path) -> None:
+    """Write the checkpoint and the learning curve (process 0 only; every process takes part in
+    gathering the state)."""
+    host_runner = sharding.to_host(runner)
+    if sharding.is_main_process():  # one writer: --out is shared by all hosts
+        checkpoint.save(out / "checkpoint.msgpack", host_runner, {"config": dataclasses.asdict(config), "rows": rows})
+        write_curve(rows, out)
+
+
+def train_chunks(trainer, runner, rows: list[dict], config: MainConfig, out: Path):
+    """Train to ``num_updates`` in compiled chunks with a progress bar, checkpointing after each.
+    -> (runner, rows, seconds per update of each chunk)."""
     from tqdm import tqdm
 
-    config = parse_config(MainConfig, argv, description=__doc__)
-    if config.num_updates < 1 or config.chunk < 1:
-        raise ValueError("--num-updates and --chunk must be at least 1")
-    if config.devices < 0:
-        raise ValueError(f"--devices must be 0 (all available) or a device count, got {config.devices}")
-    sharding.maybe_initialize_distributed()  # before anything else touches the devices
-    mesh = sharding.make_mesh(config.devices or None)
-    sharding.check_divisible(config.num_envs, mesh, "--num-envs")
-    model = pretrained.load_model(config.model)
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env, env_params = make_env(config, model)
-    pc = ppo_config(config)
-    trainer = ppo.make_train(pc, env, env_params, mesh=mesh)
-    init = jax.jit(trainer.init)
-    runner = init(jax.random.PRNGKey(config.seed))
-    ckpt = out / "checkpoint.msgpack"
-    rows: list[dict] = []
-    if ckpt.exists():
-        runner, meta = checkpoint.load(ckpt, runner)
-        same_run = lambda c: {k: v for k, v in c.items() if k not in RESUMABLE_FIELDS}  # noqa: E731
-        if same_run(meta.get("config", {})) != same_run(dataclasses.asdict(config)):
-            raise ValueError(f"{ckpt}: checkpoint of another configuration; use another --out")
-        rows = meta["rows"]
-        runner = ppo.place_runner(runner, mesh)  # host arrays back onto the mesh
-        print(f"resuming from {ckpt} at update {int(runner.update)}")
+    pc = config.ppo
     chunk = jax.jit(trainer.train_chunk, static_argnums=1)
     done = int(runner.update)
-    t_start = time.time()
     chunk_seconds: list[float] = []
-    bar = tqdm(total=config.num_updates, initial=done, desc="ppo", dynamic_ncols=True)
-    while done < config.num_updates:
-        n = min(config.chunk, config.num_updates - done)
+    bar = tqdm(total=pc.num_updates, initial=done, desc="ppo", dynamic_ncols=True)
+    while done < pc.num_updates:
+        n = min(config.chunk, pc.num_updates - done)
         t0 = time.time()
         runner, metrics = chunk(runner, n)
         jax.block_until_ready(metrics)
         chunk_seconds.append((time.time() - t0) / n)  # per update
-        metrics = jax.tree_util.tree_map(np.asarray, metrics)
-        for i in range(n):
-            row = {k: float(v[i]) for k, v in metrics.items()}
-            row["env_steps"] = int(row["update"]) * pc.num_envs * pc.num_steps
-            rows.append(row)
+        rows += curve_rows(jax.tree_util.tree_map(np.asarray, metrics), n, pc.num_envs * pc.rollout_steps)
         done = int(runner.update)
         bar.update(n)
         bar.set_postfix(reward=f"{rows[-1]['mean_reward']:.3f}", r_div=f"{rows[-1]['r_div']:.2f}",
                         r_smooth=f"{rows[-1]['r_smooth']:.3f}")
-        host_runner = sharding.to_host(runner)  # every process takes part (a gather across hosts)
-        if sharding.is_main_process():  # one writer: --out is shared by all hosts
-            checkpoint.save(ckpt, host_runner, {"config": dataclasses.asdict(config), "rows": rows})
-            write_curve(rows, out)
+        checkpoint_step(runner, rows, config, out)
     bar.close()
-    # The first chunk compiles: its excess over the later chunks' per-update time is compilation.
-    steady = float(np.median(chunk_seconds[1:])) if len(chunk_seconds) > 1 else 0.0
-    first_n = min(config.chunk, config.num_updates)
-    compile_seconds = max(0.0, chunk_seconds[0] * first_n - steady * first_n) if chunk_seconds else 0.0
-    train_seconds = (time.time() - t_start) - compile_seconds
-    planner_meta = {"kind": "planner", "planner": {"hidden": pc.hidden, "layers": pc.layers},
+    return runner, rows, chunk_seconds
+
+
+def save_planner(runner, env_params, config: MainConfig, model, out: Path) -> None:
+    planner_meta = {"kind": "planner", "planner": {"hidden": config.ppo.hidden, "layers": config.ppo.layers},
                     "smooth_sigma2": float(env_params.smooth_sigma2),
-                    "episode_clips": config.episode_clips, "novelty_window": config.novelty_window,
-                    "matchings_only": config.matchings_only, "config": dataclasses.asdict(config),
+                    "episode_clips": config.env.episode_clips, "novelty_window": config.env.novelty_window,
+                    "matchings_only": config.env.matchings_only, "config": dataclasses.asdict(config),
                     "model_step": model.meta.get("step")}
     host_params = sharding.to_host(runner.train_state.params)
     if sharding.is_main_process():
         checkpoint.save(out / "planner.msgpack", {"params": host_params}, planner_meta)
 
-    # Evaluation on keys never used in training: one compiled program, the policy chosen by index.
-    network = trainer.network
-    params = runner.train_state.params
+
+def evaluate_policies(network, params, env, env_params, config: MainConfig) -> dict:
+    """Mean return and its standard error of each of ``POLICIES`` over ``eval_episodes`` episodes
+    on keys never used in training: one compiled program, the policy chosen by index."""
+    n_actions = config.env.num_actions
 
     def policy(index, key, obs):
         pi, _ = network.apply(params, obs)
-        n_actions = G.NUM_MATCHINGS if config.matchings_only else G.NUM_ACTIONS
         return jax.lax.switch(index, [lambda: pi.mode().astype(jnp.int32),
                                       lambda: jax.random.randint(key, (), 0, n_actions),
                                       lambda: keep_action(obs),
@@ -208,16 +196,46 @@ def main(argv: list[str] | None = None) -> dict:
 
     @jax.jit
     def evaluate(index, key):
-        return ppo.evaluate(lambda k, o: policy(index, k, o), env, env_params, key, config.eval_episodes,
-                            config.episode_clips)
+        return ppo.evaluate(lambda k, o: policy(index, k, o), env, env_params, key, config.eval_episodes)
 
     eval_key = jax.random.PRNGKey(config.seed + EVAL_SEED_OFFSET)
     result = {}
-    t_eval = time.time()
-    for index, name in enumerate(("learned", "random", "keep_partners", "learned_sampled")):
+    for index, name in enumerate(POLICIES):
         returns = np.asarray(evaluate(index, eval_key))
         result[f"{name}_return"] = float(returns.mean())
         result[f"{name}_return_stderr"] = float(returns.std(ddof=1) / np.sqrt(len(returns)))
+    result["learned_beats_random_by_2_stderr"] = bool(
+        result["learned_return"] - result["random_return"]
+        > 2 * np.hypot(result["learned_return_stderr"], result["random_return_stderr"]))
+    return result
+
+
+def compile_and_train_seconds(chunk_seconds: list[float], config: MainConfig, total: float) -> tuple[float, float, float]:
+    """The first chunk compiles: its excess over the later chunks' per-update time is compilation.
+    -> (compile seconds, train seconds, steady seconds per update)."""
+    steady = float(np.median(chunk_seconds[1:])) if len(chunk_seconds) > 1 else 0.0
+    first_n = min(config.chunk, config.ppo.num_updates)
+    compile_seconds = max(0.0, chunk_seconds[0] * first_n - steady * first_n) if chunk_seconds else 0.0
+    return compile_seconds, total - compile_seconds, steady
+
+
+def main(argv: list[str] | None = None) -> dict:
+    config = parse_config(MainConfig, argv, description=__doc__)
+    sharding.maybe_initialize_distributed()  # before anything else touches the devices
+    mesh = sharding.make_mesh(config.devices or None)
+    sharding.check_divisible(config.ppo.num_envs, mesh, "--envs")
+    model = pretrained.load_model(config.model)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env, env_params = make_env(config, model)
+    trainer = ppo.make_train(config.ppo, env, env_params, mesh=mesh)
+    runner, rows = resume_or_init(trainer, config, out / "checkpoint.msgpack", mesh)
+    t_start = time.time()
+    runner, rows, chunk_seconds = train_chunks(trainer, runner, rows, config, out)
+    compile_seconds, train_seconds, steady = compile_and_train_seconds(chunk_seconds, config, time.time() - t_start)
+    save_planner(runner, env_params, config, model, out)
+    t_eval = time.time()
+    result = evaluate_policies(trainer.network, runner.train_state.params, env, env_params, config)
     result.update(
         eval_episodes=config.eval_episodes,
         smooth_sigma2=float(env_params.smooth_sigma2),
@@ -226,9 +244,6 @@ def main(argv: list[str] | None = None) -> dict:
         train_seconds=round(train_seconds, 1),
         compile_seconds=round(compile_seconds, 1),
         env_steps=int(rows[-1]["env_steps"]) if rows else 0,
-        learned_beats_random_by_2_stderr=bool(
-            result["learned_return"] - result["random_return"]
-            > 2 * np.hypot(result["learned_return_stderr"], result["random_return_stderr"])),
         seconds_per_update=round(steady, 2),
         total_seconds=round(time.time() - t_start, 1),
     )

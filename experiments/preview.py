@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import Literal
 from pathlib import Path
 
 import numpy as np
@@ -18,19 +19,20 @@ import numpy as np
 from mcia import viz
 from mcia.cli import parse_config, run_main
 from mcia.data import cmu
+from mcia.data.dataset import source_field
 from mcia.data.export import write_smpl_bvh
 from mcia.data.skeleton import FPS
 
 
 @dataclasses.dataclass(frozen=True)
 class PreviewConfig:
-    bvh_dir: str = str(cmu.DEFAULT_DUET_DIR)
-    pair: str = "01"
+    bvh_dir: str = source_field()  # source data: a directory of BVH pairs
+    pair: str = "01"  # trial number of the pair
     start: float = 0.0  # seconds into the trial
-    seconds: float = 8.0
-    out: str = "out/preview"
-    video: str = "gif"  # gif or mp4
-    keyframes: int = 6
+    seconds: float = 8.0  # length of the excerpt
+    out: str = "out/preview"  # output directory
+    video: Literal["gif", "mp4"] = "gif"  # animation format
+    keyframes: int = 6  # poses in the key-frame figure
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -1,7 +1,7 @@
-"""Sample quality of the two-character model against held-out data (issue 3, item 6).
+"""Sample quality of the two-character model against held-out data.
 
     python -m experiments.sample_quality [--model runs/x/model.msgpack] [--out out/sample_quality]
-                                         [--samples 64] [--steps 20] [--cfg-scale 1] [--seed 0]
+                                         [--samples 64] [--ddim-steps 20] [--cfg-scale 1] [--seed 0]
 
 Draws ``samples`` two-person windows unconditionally (nothing observed) and ``samples``
 inpainted ones (the first ``observed_frames`` frames of held-out test windows given, the rest
@@ -37,11 +37,12 @@ import numpy as np
 from mcia import representation as rep
 from mcia import viz
 from mcia.cli import parse_config, run_main
-from mcia.data import cmu
-from mcia.data.dataset import DatasetConfig, prepare
+from mcia.data.dataset import cache_field, prepare
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
+from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import motion_metrics as mm
+from mcia.interaction.space import SpaceConfig
 
 SPACING_M = 3.0  # samples side by side in the animation
 
@@ -51,19 +52,19 @@ class SampleQualityConfig:
     """Mirrored one to one on the command line."""
 
     model: Optional[str] = None  # a model.msgpack; None = the built-in model
-    out: str = "out/sample_quality"
+    out: str = "out/sample_quality"  # output directory
     samples: int = 64  # windows of each kind
-    steps: int = SamplerConfig.num_steps  # DDIM steps
-    cfg_scale: float = 1.0  # classifier-free guidance (1 = conditional only)
-    seed: int = 0
-    bvh_dir: Optional[str] = None  # None = the directory the model was trained on (its meta), else the duets
-    data_dir: str = "data"  # dataset cache
-    observed_frames: int = 10  # H: frames given to the inpainted samples
+    sampler: SamplerConfig = SamplerConfig()
+    seed: int = 0  # PRNG seed of the samples
+    # Source data; "" = the directory the model was trained on (its meta)
+    data: str = dataclasses.field(default="", metadata={"aliases": ("bvh-dir",)})
+    cache: str = cache_field()  # dataset cache directory
+    observed_frames: int = SpaceConfig.observed  # H: frames given to the inpainted samples
     motion_type: Optional[str] = None  # None = the model's first motion type
     animated: int = 4  # samples in each animation
 
     def __post_init__(self):
-        for name in ("samples", "steps", "observed_frames"):
+        for name in ("samples", "observed_frames"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.animated < 0:
@@ -153,30 +154,21 @@ def write_pictures(out: Path, kinds: dict, data_hip: np.ndarray, animated: int, 
 def held_out_windows(config: SampleQualityConfig, meta: dict) -> tuple[np.ndarray, dict]:
     """The complete held-out test windows of the model's own split (its data directory, window,
     stride, classes, held-out pairs or sets); windows padded past a short sequence's end are left out."""
-    train_config = meta.get("train_config", {})
     test_pairs = tuple(meta.get("data", {}).get("test_pairs", ()))
-    bvh_dir = config.bvh_dir or train_config.get("bvh_dir") or str(cmu.DEFAULT_DUET_DIR)
-    dataset, path, _ = prepare(
-        DatasetConfig(
-            bvh_dir=bvh_dir,
-            out=config.data_dir,
-            window=int(train_config.get("window", DatasetConfig.window)),
-            stride=int(train_config.get("stride", DatasetConfig.stride)),
-            test_trials=test_pairs,
-            classes=tuple(train_config.get("classes", DatasetConfig.classes)),
-        )
-    )
+    data = train_config_from_meta(meta.get("train_config", {})).data
+    data = dataclasses.replace(data, bvh_dir=config.data or data.bvh_dir, cache=config.cache, test_trials=test_pairs)
+    dataset, path, _ = prepare(data)
     test = dataset.test
     if dataset.test_valid is not None and len(test):
         test = test[dataset.test_valid.min(axis=1) > 0]
     if len(test) == 0:
-        raise ValueError(f"{bvh_dir}: no held-out windows (held-out pairs {list(test_pairs)} not found)")
-    return test, {"cache": str(path), "data": bvh_dir, "test_pairs": dataset.meta["test_pairs"],
+        raise ValueError(f"{data.bvh_dir}: no held-out windows (held-out pairs {list(test_pairs)} not found)")
+    return test, {"cache": str(path), "data": data.bvh_dir, "test_pairs": dataset.meta["test_pairs"],
                   "test_windows": len(test)}
 
 
 def main(argv: list[str] | None = None) -> dict:
-    config = parse_config(SampleQualityConfig, argv, description=__doc__)
+    config = parse_config(SampleQualityConfig, argv, description=__doc__, aliases={"steps": "ddim-steps"})
     start_time = time.time()
     model_path = Path(config.model) if config.model else pretrained.DEFAULT_MODEL_PATH
     model = pretrained.load_model(model_path)
@@ -193,7 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{model.config.blocks} blocks); {len(test)} held-out windows of {frames} frames, "
           f"pairs {data_info['test_pairs']}")
 
-    sampler = SamplerConfig(num_steps=config.steps, cfg_scale=config.cfg_scale)
+    sampler = config.sampler
     n, h = config.samples, config.observed_frames
     key_uncond, key_inpaint = jax.random.split(jax.random.PRNGKey(config.seed))
     chosen = np.linspace(0, len(test) - 1, n).round().astype(int)  # spread over the held-out pairs
@@ -244,8 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
         "samples": n,
         "observed_frames": h,
         "frames": frames,
-        "ddim_steps": config.steps,
-        "cfg_scale": config.cfg_scale,
+        "ddim_steps": sampler.num_steps,
+        "cfg_scale": sampler.cfg_scale,
         "model_step": meta.get("step"),
         "sampling_seconds": timing,
         "seconds": round(time.time() - start_time, 1),

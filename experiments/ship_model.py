@@ -15,10 +15,10 @@ import dataclasses
 import json
 from pathlib import Path
 
-from mcia.cli import parse_config, run_main
-from mcia.data.dataset import DatasetConfig, prepare
+from mcia.cli import command_flags, parse_config, run_main
+from mcia.data.dataset import prepare
 from mcia.diffusion import pretrained
-from mcia.diffusion.train import TrainConfig
+from mcia.diffusion.train import train_config_from_meta
 from mcia.interaction.env import data_seam_sigma2
 from mcia.interaction.space import SpaceConfig
 
@@ -27,22 +27,13 @@ MAX_BYTES = 20 * 1024 * 1024
 
 @dataclasses.dataclass(frozen=True)
 class ShipConfig:
-    run: str = "runs/salsa_w256"
-    out: str = str(pretrained.DEFAULT_MODEL_PATH.parent)
+    run: str = "runs/salsa_w256"  # the training run's directory
+    out: str = str(pretrained.DEFAULT_MODEL_PATH.parent)  # where the shipped model goes
 
 
 def training_command(train_config: dict) -> str:
-    """The command line that reproduces a run (non-default flags only)."""
-    def norm(v):
-        return list(v) if isinstance(v, (tuple, list)) else v
-
-    def text(v):
-        return " ".join(str(x) for x in v) if isinstance(v, (tuple, list)) else str(v)
-
-    defaults = dataclasses.asdict(TrainConfig())
-    flags = [f"--{k.replace('_', '-')} {text(v)}" for k, v in train_config.items()
-             if k in defaults and norm(defaults[k]) != norm(v)]
-    return " ".join(["python -m experiments.train_diffusion"] + flags)
+    """The command line that reproduces a run (non-default flags only) from its recorded config."""
+    return " ".join(["python -m experiments.train_diffusion"] + command_flags(train_config_from_meta(train_config)))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -55,9 +46,8 @@ def main(argv: list[str] | None = None) -> dict:
         rows = list(csv.DictReader(f))
     last = rows[-1]
     vals = [r for r in rows if r["val_loss"]]
-    dataset, _, _ = prepare(DatasetConfig(bvh_dir=tc["bvh_dir"], out=tc["data_dir"], window=tc["window"],
-                                          stride=tc["stride"], classes=tuple(tc.get("classes", DatasetConfig.classes)),
-                                          test_trials=tuple(meta["data"]["test_pairs"])))
+    dataset, _, _ = prepare(dataclasses.replace(train_config_from_meta(tc).data,
+                                                test_trials=tuple(meta["data"]["test_pairs"])))
     # A fine-tuned run: record what it started from (that file may be the one overwritten here).
     base_lines = ""
     if tc.get("init_from"):

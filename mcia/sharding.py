@@ -17,6 +17,8 @@ sharding-aware types throughout.
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 from typing import Any
 
@@ -128,6 +130,12 @@ def maybe_initialize_distributed(environ=None) -> dict | None:
     else:
         jax.distributed.initialize()
     return settings
+
+
+def devices_field():
+    """The ``devices`` setting every command shares: how many of ``jax.devices()`` its batch is
+    split over; 0 = all available."""
+    return dataclasses.field(default=0)
 
 
 def make_mesh(num_devices: int | None = None) -> Mesh:

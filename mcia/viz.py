@@ -569,3 +569,26 @@ def plot_curves(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def partner_groups(partner: np.ndarray, frames_per_clip: int) -> np.ndarray:
+    """Per-frame pair ids ``[F, N]`` for the animation (-1 single) from per-clip partners ``[T, N]``."""
+    idx = np.arange(partner.shape[1])
+    ids = np.where(partner >= 0, np.minimum(idx[None], partner), -1)
+    return np.repeat(ids, frames_per_clip, axis=0)
+
+
+def transition_keyframes(episodes, method_label: str, out: Path, seed_index: int = 0) -> Path | None:
+    """Paper Fig. 7 style: the first re-grouping of one episode, characters that change partner in colour."""
+    pos = np.asarray(episodes.positions[seed_index])  # [T, C, w, 22, 3]
+    partner = np.asarray(episodes.partner[seed_index])
+    real = np.asarray(episodes.real[seed_index]) > 0
+    t, c, w = pos.shape[:3]
+    world = np.moveaxis(pos, 1, 0).reshape(c, t * w, 22, 3)[real]
+    partner = partner[:, real]
+    groups = partner_groups(partner, w)
+    changed = np.nonzero((partner[1:] != partner[:-1]).any(axis=1))[0]
+    seam = (int(changed[0]) + 1) * w if len(changed) else w
+    frames = [max(0, seam - 20), max(0, seam - 10), seam, min(t * w - 1, seam + 10), min(t * w - 1, seam + 25)]
+    return keyframe_figure(world, out, frames, groups=groups,
+                           title=f"{method_label}: a transition (frames {frames[0]}–{frames[-1]})")

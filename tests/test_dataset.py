@@ -34,7 +34,7 @@ def _link_pairs(tmp_path: Path, trials=("05", "10", "12")) -> Path:
 def small_dataset(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ds")
     d = _link_pairs(tmp)
-    config = DatasetConfig(bvh_dir=str(d), out=str(tmp / "cache"), stride=10)
+    config = DatasetConfig(bvh_dir=str(d), cache=str(tmp / "cache"), stride=10)
     dataset, path, rebuilt = prepare(config)
     return config, dataset, path, rebuilt
 
@@ -92,7 +92,7 @@ def test_cache_is_reused_and_rebuilt_when_a_source_changes(small_dataset, tmp_pa
     shutil.copytree(config.bvh_dir, d, symlinks=False)
     with open(d / "60_10_scaled.bvh", "a") as f:
         f.write("\n")
-    changed, path3, rebuilt3 = prepare(DatasetConfig(bvh_dir=str(d), out=config.out, stride=config.stride))
+    changed, path3, rebuilt3 = prepare(DatasetConfig(bvh_dir=str(d), cache=config.cache, stride=config.stride))
     assert rebuilt3 and path3 != path
     np.testing.assert_allclose(changed.train, dataset.train, atol=1e-6)
 
@@ -110,7 +110,7 @@ def _run(module: str, *args: str, cwd=REPO):
 
 def test_prepare_data_prints_summary_json(tmp_path):
     d = _link_pairs(tmp_path, trials=("05", "12", "14"))
-    r = _run("experiments.prepare_data", "--bvh-dir", str(d), "--out", str(tmp_path / "cache"), "--stride", "20")
+    r = _run("experiments.prepare_data", "--data", str(d), "--cache", str(tmp_path / "cache"), "--stride", "20")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     for key in ("pairs", "train_pairs", "test_pairs", "frames_per_person", "fps", "feature_dim", "windows",

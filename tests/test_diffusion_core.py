@@ -283,7 +283,7 @@ def test_guidance_pulls_toward_target(trained_like):
     pull = lambda x0: -jnp.sum((x0 - target) ** 2)  # noqa: E731
     draw = jax.jit(
         lambda s: sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed, mask,
-                         SamplerConfig(num_steps=6, guidance_scale=s), 0, guidance_fn=pull)
+                         SamplerConfig(num_steps=6), 0, guidance_fn=pull, guidance_scale=s)
     )  # the scale is traced, so all three draws share one compilation
     dist = lambda x: float(jnp.linalg.norm((x - target)[:, 4:]))  # noqa: E731
     free, mild, strong = (draw(jnp.float32(s)) for s in (0.0, 0.1, 0.25))

@@ -11,7 +11,9 @@ from mcia import representation as rep
 from mcia.diffusion.sampler import SamplerConfig
 from mcia.evaluation import episodes as EV
 from mcia.interaction import scene as SC
+from mcia.diffusion.net import make_net
 from mcia.interaction import space as S
+from mcia.interaction.guidance import GuidanceConfig
 
 W_NEW = 8
 
@@ -96,7 +98,7 @@ def test_mode_count():
 # ----------------------------------------------------------------------------- batched == loop
 
 H, NEW = 4, 6
-CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=5.0, acc_weight=0.0, seam_blend=NEW,
+CFG = S.SpaceConfig(observed=H, new=NEW, guidance=GuidanceConfig(guidance_scale=5.0, acc_weight=0.0), seam_blend=NEW,
                     sampler=SamplerConfig(num_steps=2))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
 
@@ -121,14 +123,17 @@ def _noisy_template_apply(params, x, t, c):
 
 
 def test_batched_evaluation_equals_a_loop_over_seeds():
-    net = S.make_net(jnp.asarray(_template_pair()), STATS01, 0, 1)
+    net = make_net(_noisy_template_apply, jnp.asarray(_template_pair()), STATS01, 0, 1)
     keys = jax.random.split(jax.random.PRNGKey(3), 3)
-    evaluate = EV.make_evaluator(_noisy_template_apply, 6, 3, SC.random_policy, CFG, half=3)
+    evaluate = EV.make_evaluator(6, 3, SC.random_policy, CFG, half=3)
     batched = evaluate(net, keys)
     chex_shape = batched.hip_distance.shape
     assert chex_shape == (3,)
-    one = jax.jit(lambda n, k: EV.episode_metrics(*EV.run_episode(_noisy_template_apply, n, k, 6, 3, SC.random_policy,
-                                                                   CFG), half=3))
+    def one_episode(n, k):
+        ep = EV.run_episode(n, k, 6, 3, SC.random_policy, CFG)
+        return EV.episode_metrics(ep.positions, ep.partner, ep.real, half=3)
+
+    one = jax.jit(one_episode)
     for i, k in enumerate(keys):
         single = one(net, k)
         for name, a, b in zip(EV.EpisodeMetrics._fields, single, batched):
@@ -142,9 +147,9 @@ def test_batched_evaluation_equals_a_loop_over_seeds():
 
 
 def test_episode_needs_a_transition():
-    net = S.make_net(jnp.asarray(_template_pair()), STATS01, 0, 1)
+    net = make_net(_noisy_template_apply, jnp.asarray(_template_pair()), STATS01, 0, 1)
     with pytest.raises(ValueError, match="at least 2 clips"):
-        EV.run_episode(_noisy_template_apply, net, jax.random.PRNGKey(0), 4, 1, SC.keep_policy, CFG)
+        EV.run_episode(net, jax.random.PRNGKey(0), 4, 1, SC.keep_policy, CFG)
 
 
 def test_entry_point_configs_refuse_bad_values_and_claims_read_the_rows():

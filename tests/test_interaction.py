@@ -24,12 +24,14 @@ import pytest
 from denoiser_helpers import random_denoiser_params
 from mcia import checkpoint
 from mcia import representation as rep
-from mcia.data.skeleton import LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
+from mcia.data.skeleton import FPS, LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
 from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser
+from mcia.diffusion.net import make_net
 from mcia.diffusion.sampler import SamplerConfig
 from mcia.evaluation import scene_metrics as sm
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
+from mcia.interaction import guidance as GD
 from mcia.interaction import scene as SC
 from mcia.interaction import space as S
 
@@ -37,10 +39,10 @@ REPO = Path(__file__).resolve().parents[1]
 H, NEW = 4, 6
 W = H + NEW
 # Guidance strong enough to dominate the random tiny model's output.
-CFG = S.SpaceConfig(observed=H, new=NEW, guidance_scale=20.0, acc_weight=0.0, seam_blend=NEW,
-                    sampler=SamplerConfig(num_steps=2))
+CFG = S.SpaceConfig(observed=H, new=NEW, seam_blend=NEW, sampler=SamplerConfig(num_steps=2),
+                    guidance=GD.GuidanceConfig(guidance_scale=20.0, acc_weight=0.0))
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)
-NO_EXTERNAL = S.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
+NO_EXTERNAL = GD.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
 
 variants = pytest.mark.parametrize("variant", [lambda f: f, jax.jit], ids=["eager", "jit"])
@@ -85,7 +87,7 @@ def canonical_pair(frames: int = W, speed: float = 0.01) -> np.ndarray:
 
 
 def world_hips(features) -> np.ndarray:
-    return np.asarray(S.hips_xz(jnp.asarray(features)))
+    return np.asarray(GD.hips_xz(jnp.asarray(features)))
 
 
 # --------------------------------------------------------------------------- shared compiled pieces
@@ -109,35 +111,41 @@ def template_apply(params, x, t, c):
 
 @pytest.fixture(scope="module")
 def net():
-    return S.make_net(random_params(TINY), STATS01, motion_type=0, null_type=TINY.null_motion_type)
+    return make_net(tiny_apply, random_params(TINY), STATS01, motion_type=0, null_type=TINY.null_motion_type)
 
 
 @pytest.fixture(scope="module")
 def template_net():
-    return S.make_net(jnp.asarray(canonical_pair()), STATS01, 0, 1)
+    return make_net(template_apply, jnp.asarray(canonical_pair()), STATS01, 0, 1)
 
 
 @functools.lru_cache(maxsize=None)
-def clip_fn(apply, config: S.SpaceConfig):
+def clip_fn(config: S.SpaceConfig):
     """Jitted ``(net, key, history, real, action) -> UnitClip`` without external targets."""
-    return jax.jit(lambda n, k, h, r, a: S.unit_clip(apply, n, k, h, r, a, NO_EXTERNAL, config))
-
-
-_SCENE_FIRST_CLIP = SC._first_clip  # start_scene builds a fresh jit each call; tests share one
+    return jax.jit(lambda n, k, h, r, a: S.unit_clip(n, k, h, r, a, NO_EXTERNAL, config))
 
 
 @functools.lru_cache(maxsize=None)
 def first_clip_fn():
-    return _SCENE_FIRST_CLIP(tiny_apply, CFG)
+    """Jitted ``(net, key, scene, actions, frames) -> (scene, new, raw)``: a scene's first clip."""
+    return jax.jit(lambda n, k, s, a, f: SC.scene_clip(n, k, s, a, CFG, frames=f))
+
+
+@functools.lru_cache(maxsize=None)
+def start_fn():
+    return jax.jit(SC.start_scene, static_argnums=(2, 3), static_argnames=("capacity", "facing"))
 
 
 @functools.lru_cache(maxsize=None)
 def rollout_fn():
-    return jax.jit(lambda n, k, s: SC.rollout(tiny_apply, n, k, s, 1, SC.random_policy, CFG))
+    return jax.jit(lambda n, k, s: SC.rollout(n, k, s, 1, SC.random_policy, CFG))
 
 
-def _order(order: str, guidance: bool = True) -> S.SpaceConfig:
-    return dataclasses.replace(CFG, order=order, guidance=guidance)
+def _order(order: str, guidance: bool = True, smooth: float | None = None) -> S.SpaceConfig:
+    g = dataclasses.replace(CFG.guidance, enabled=guidance)
+    if smooth is not None:
+        g = dataclasses.replace(g, guidance_smooth=smooth)
+    return dataclasses.replace(CFG, order=order, guidance=g)
 
 
 # =========================================================================== re-grouping tables
@@ -283,20 +291,20 @@ def test_new_pairs_on_a_hand_made_sequence():
 
 def test_guidance_objective_ignores_invalid_targets():
     window = jnp.asarray(canonical_pair())
-    frame, stats_net = rep.identity_frame(), S.make_net(None, STATS01)
+    frame = rep.identity_frame()
     on_top = jnp.zeros((1, W, 2))  # a target on A's hips
     far = jnp.full((1, W, 2), 30.0)
 
-    objective = jax.jit(lambda hips, valid, real: S.guidance_objective(window, frame, real, S.Targets(hips, valid),
-                                                                      stats_net, CFG))
+    objective = jax.jit(lambda hips, valid, real: GD.guidance_objective(window, frame, real, GD.Targets(hips, valid),
+                                                                       STATS01, CFG.observed, CFG.guidance))
 
     def j(hips, valid, real=jnp.ones(2)):
         return float(objective(hips, valid, real))
 
     assert j(on_top, jnp.zeros(1)) == 0.0
-    assert j(far, jnp.ones(1)) == pytest.approx(CFG.tau, rel=1e-5), "capped at tau"
-    assert j(on_top, jnp.ones(1)) < 0.5 * CFG.tau
-    assert j(jnp.concatenate([far, on_top]), jnp.array([1.0, 0.0])) == pytest.approx(CFG.tau, rel=1e-5)
+    assert j(far, jnp.ones(1)) == pytest.approx(CFG.guidance.tau, rel=1e-5), "capped at tau"
+    assert j(on_top, jnp.ones(1)) < 0.5 * CFG.guidance.tau
+    assert j(jnp.concatenate([far, on_top]), jnp.array([1.0, 0.0])) == pytest.approx(CFG.guidance.tau, rel=1e-5)
     # Only real members are measured: B alone (0.8 m from the target) scores more than A and B
     # together (A stands on it).
     assert j(on_top, jnp.ones(1), jnp.array([0.0, 1.0])) > j(on_top, jnp.ones(1))
@@ -305,7 +313,7 @@ def test_guidance_objective_ignores_invalid_targets():
 @variants
 def test_unit_and_external_targets_exclude_non_real(variant):
     hips = jnp.arange(4 * W * 2, dtype=jnp.float32).reshape(4, W, 2)
-    external = S.Targets(jnp.zeros((3, W, 2)), jnp.array([1.0, 0.0, 1.0]))
+    external = GD.Targets(jnp.zeros((3, W, 2)), jnp.array([1.0, 0.0, 1.0]))
     members = jnp.array([2, G.VIRTUAL])  # a single and its virtual partner
     t = variant(S._unit_targets)(hips, jnp.array([1.0, 1.0, 0.0, 0.0]), members, external)
     np.testing.assert_array_equal(t.valid, [1, 1, 0, 0, 1, 0, 1])  # own member and ungenerated out
@@ -341,7 +349,7 @@ def test_virtual_partners_and_fillers_are_no_guidance_targets(template_net, orde
     """With a stand-in model whose x0 is a fixed pair window, only guidance moves anyone. The
     probe (character 1) must not react to where a virtual partner or an imaginary filler
     stands, while it does react to a real partner standing on the same spot."""
-    fn = clip_fn(template_apply, _order(order))
+    fn = clip_fn(_order(order))
     key = jax.random.PRNGKey(0)
     out = {}
     for case in ("virtual", "filler", "real"):
@@ -371,8 +379,8 @@ def test_guidance_separates_overlapping_groups(net, order):
     history = unit_history(a, b, a, b)  # pair (2, 3) stands exactly on pair (0, 1)
     # No temporal smoothing of the hip step here: the random tiny model's hips scatter from frame
     # to frame, so their per-frame gradients point every way and averaging them cancels.
-    guided_fn = clip_fn(tiny_apply, dataclasses.replace(_order(order), guidance_smooth=0.0))
-    free_fn = clip_fn(tiny_apply, dataclasses.replace(_order(order, guidance=False), guidance_smooth=0.0))
+    guided_fn = clip_fn(_order(order, smooth=0.0))
+    free_fn = clip_fn(_order(order, guidance=False, smooth=0.0))
     gains = []
     for seed in range(6):  # the random model scatters hips; a gradient step is no guarantee per key
         key = jax.random.PRNGKey(seed)
@@ -386,7 +394,7 @@ def test_guidance_separates_overlapping_groups(net, order):
 
 
 def test_unit_clip_outputs_real_characters_only(net):
-    fn = clip_fn(tiny_apply, CFG)
+    fn = clip_fn(CFG)
     history = unit_history(([0, 0, 0], 0.0), ([0, 0, 0.8], np.pi), ([3, 0, 0], 0.5), ([3, 0, 0.8], 2.0))
     for action in (0, 3, 8, 9):
         clip = fn(net, jax.random.PRNGKey(action), history, jnp.ones(4), jnp.int32(action))
@@ -407,7 +415,7 @@ def test_unit_clip_outputs_real_characters_only(net):
 def test_unit_clip_is_deterministic(net):
     history = unit_history(([0, 0, 0], 0.0), ([0, 0, 0.8], np.pi), ([3, 0, 0], 0.5), ([3, 0, 0.8], 2.0))
     for order in ("sequential", "parallel"):
-        fn = clip_fn(tiny_apply, _order(order))
+        fn = clip_fn(_order(order))
         one = fn(net, jax.random.PRNGKey(3), history, jnp.ones(4), jnp.int32(1))
         again = fn(net, jax.random.PRNGKey(3), history, jnp.ones(4), jnp.int32(1))
         other = fn(net, jax.random.PRNGKey(4), history, jnp.ones(4), jnp.int32(1))
@@ -422,10 +430,9 @@ SIGMA2 = 1e8  # the random tiny model's seam jerk D is ~1e7-1e8 (m/s^2)^2; keeps
 
 @pytest.fixture(scope="module")
 def env_setup(net):
-    env = E.InteractionEnv(tiny_apply, CFG)
+    env = E.InteractionEnv(E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, pair_distance=2.0))
     bank = jnp.asarray(np.stack([canonical_pair(), canonical_pair(speed=0.03)]))
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2), pair_distance=jnp.float32(2.0),
-                         episode_clips=2, novelty_window=3)
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2))
     return env, params, jax.jit(env.reset), jax.jit(env.step)
 
 
@@ -448,7 +455,7 @@ def test_env_rewards_and_auto_reset(env_setup):
     env, params, reset, step = env_setup
     obs, state = reset(jax.random.PRNGKey(2), params)
     assert_finite((obs, state))
-    assert obs.characters.shape == (4, E.CHARACTER_FEATURES) and int(state.t) == 0
+    assert obs.pelvis.shape == (4, 2) and obs.poses.shape == (4, 66 * len(E.OBS_POSE_FRAMES)) and int(state.t) == 0
     np.testing.assert_array_equal(state.recent, [0, -1, -1])
     _, _, r_same, _, info_same = step(jax.random.PRNGKey(3), state, jnp.int32(0), params)
     assert float(info_same["r_div"]) == 0.0, "the initial grouping is not new"
@@ -481,9 +488,9 @@ def test_seam_jerk_energy_hand_made():
     np.testing.assert_allclose(E.seam_jerk_energy(still_acc, 10), 0.0, atol=1e-3)
     cubic = jnp.zeros((20, NUM_JOINTS, 3)).at[..., 0].set(jnp.broadcast_to(1e-3 * f[:, 0] ** 3, (20, NUM_JOINTS)))
     # Third difference 6e-3 per frame^3 -> acc changes by 6e-3 * fps^2 per frame, x only.
-    np.testing.assert_allclose(E.seam_jerk_energy(cubic, 10), (6e-3 * E.FPS**2) ** 2, rtol=1e-2)
+    np.testing.assert_allclose(E.seam_jerk_energy(cubic, 10), (6e-3 * float(FPS) ** 2) ** 2, rtol=1e-2)
     windows = np.asarray(rep.motion_to_features(jnp.stack([cubic, cubic]), None))[None]  # [1, 2, 19, 262]
-    assert E.data_seam_sigma2(windows, 8) == pytest.approx((6e-3 * E.FPS**2) ** 2, rel=1e-2)
+    assert E.data_seam_sigma2(windows, 8) == pytest.approx((6e-3 * float(FPS) ** 2) ** 2, rel=1e-2)
 
 
 # =========================================================================== scenes
@@ -518,9 +525,8 @@ def test_unit_actions_apply_actions_round_trip(variant):
     np.testing.assert_array_equal(variant(SC.unit_actions)(partner, units), [G.action_of_partner([-1, 2, 1, -1]), 9])
 
 
-def test_scene_not_multiple_of_four_and_adding_characters(net, monkeypatch):
-    monkeypatch.setattr(SC, "_first_clip", lambda apply, config: first_clip_fn())
-    scene, first = SC.start_scene(tiny_apply, net, jax.random.PRNGKey(0), 6, CFG, capacity=8, facing="centre")
+def test_scene_not_multiple_of_four_and_adding_characters(net):
+    scene, first = start_fn()(net, jax.random.PRNGKey(0), 6, CFG, capacity=8, facing="centre")
     real = np.asarray(scene.real)
     np.testing.assert_array_equal(real, [1] * 6 + [0] * 2)
     assert first.positions.shape == (1, 8, NEW, NUM_JOINTS, 3)
@@ -572,8 +578,8 @@ def test_first_clip_has_no_phantom_targets(net):
     key, actions = jax.random.PRNGKey(0), jnp.zeros(2, jnp.int32)
     full, _ = SC.empty_scene(8, CFG)
     half, _ = SC.empty_scene(4, CFG, capacity=8)
-    _, new_full = first_clip_fn()(net, key, full, actions, frames)
-    _, new_half = first_clip_fn()(net, key, half, actions, frames)
+    _, new_full, _ = first_clip_fn()(net, key, full, actions, frames)
+    _, new_half, _ = first_clip_fn()(net, key, half, actions, frames)
     assert_finite((new_full, new_half))
     np.testing.assert_allclose(new_full[:4], new_half[:4], atol=1e-5)
 
@@ -643,9 +649,9 @@ def test_smoothed_rigid_step_is_an_ascent_direction_and_spares_observed_frames()
     g = jax.random.normal(jax.random.PRNGKey(0), (2, W, rep.FEATURE_DIM))
     stats = rep.NormStats(jnp.zeros(rep.FEATURE_DIM), jnp.ones(rep.FEATURE_DIM) * 0.5)
     for sigma in (0.0, 2.0, 4.0):
-        step = S.rigid_precondition(g, stats, sigma, smooth_start=H)
+        step = GD.rigid_precondition(g, stats, sigma, smooth_start=H)
         assert float(jnp.sum(step * g)) > 0.0  # still ascends J
-    smooth = np.asarray(S.temporal_smoothing(W, 3.0, H))
+    smooth = np.asarray(GD.temporal_smoothing(W, 3.0, H))
     np.testing.assert_allclose(smooth[:H], np.eye(W)[:H])  # observed frames untouched
     np.testing.assert_allclose(smooth.sum(axis=1), 1.0, rtol=1e-6)
     assert np.all(np.linalg.eigvalsh(0.5 * (smooth[H:, H:] + smooth[H:, H:].T)) > -1e-6)

@@ -30,6 +30,7 @@ from mcia import representation as rep
 from mcia.data.skeleton import LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
 from mcia.diffusion import pretrained
 from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser
+from mcia.diffusion.net import make_net
 from mcia.diffusion.sampler import SamplerConfig
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
@@ -43,7 +44,7 @@ CFG = S.SpaceConfig(observed=H, new=NEW, sampler=SamplerConfig(num_steps=2))
 # max_frames 40 so that the same parameters also serve experiments.ppo's 10 + 30 frame windows.
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=40, num_motion_types=1, dropout=0.0)
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
-PPO = ppo.PPOConfig(num_envs=2, num_steps=2, num_updates=2, update_epochs=1, num_minibatches=1, hidden=16,
+PPO = ppo.PPOConfig(num_envs=2, rollout_steps=2, num_updates=2, update_epochs=1, num_minibatches=1, hidden=16,
                     layers=1)
 SIGMA2 = 1e8  # the random tiny model's seam jerk D is ~1e7-1e8 (m/s^2)^2; keeps r_smooth off 0
 KEY = jax.random.PRNGKey(0)
@@ -138,11 +139,10 @@ def denoiser_params():
 
 @pytest.fixture(scope="module")
 def env_setup(denoiser_params):
-    net = S.make_net(denoiser_params, STATS01, motion_type=0, null_type=TINY.null_motion_type)
-    env = E.InteractionEnv(tiny_apply, CFG)
+    net = make_net(tiny_apply, denoiser_params, STATS01, motion_type=0, null_type=TINY.null_motion_type)
+    env = E.InteractionEnv(E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, pair_distance=2.0))
     bank = jnp.asarray(np.stack([canonical_pair(W), canonical_pair(W, speed=0.03, sway=0.02)]))
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2), pair_distance=jnp.float32(2.0),
-                         episode_clips=2, novelty_window=3)
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2))
     return env, params, jax.jit(env.reset), jax.jit(env.step)
 
 
@@ -175,7 +175,8 @@ def synthetic_observation(seed: int) -> E.Observation:
     action = int(rng.integers(G.NUM_ACTIONS))
     p = G.PARTNER[action]
     partner = (p[:, None] == np.arange(4)[None]).astype(np.float32)
-    return E.Observation(jnp.asarray(rng.normal(0.0, 1.0, (4, E.CHARACTER_FEATURES)), jnp.float32),
+    per = lambda d: jnp.asarray(rng.normal(0.0, 1.0, (4, d)), jnp.float32)  # noqa: E731
+    return E.Observation(per(2), per(2), per(2), per(66 * len(E.OBS_POSE_FRAMES)),
                          jnp.asarray(partner), jnp.asarray(rng.integers(0, 3, G.NUM_ACTIONS), jnp.float32),
                          jnp.float32(rng.uniform()))
 
@@ -242,13 +243,14 @@ def _permute_state(state: E.EnvState, perm: jax.Array, index: jax.Array) -> E.En
 
 
 def test_permute_observation_agrees_with_the_environment(real_states, env_setup):
-    _, params, _, _ = env_setup
+    env, _, _, _ = env_setup
+    clips = env.config.episode_clips
 
     @jax.jit
     def both(state):
         perms, indices = jnp.asarray(G.PERMUTATIONS), jnp.arange(len(G.PERMUTATIONS))
-        observed = jax.vmap(lambda p, i: E.observe(_permute_state(state, p, i), params.episode_clips))(perms, indices)
-        obs = E.observe(state, params.episode_clips)
+        observed = jax.vmap(lambda p, i: E.observe(_permute_state(state, p, i), clips))(perms, indices)
+        obs = E.observe(state, clips)
         permuted = jax.vmap(lambda p, i: N.permute_observation(obs, p, i))(perms, indices)
         return observed, permuted
 
@@ -442,7 +444,7 @@ def test_train_compiles_runs_and_changes_the_planner(trainer, trained):
     change = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(runner.train_state.params),
                                                             jax.tree_util.tree_leaves(start.train_state.params))]
     assert max(change) > 1e-5, "the planner's parameters did not move"
-    assert runner.obs.characters.shape == (PPO.num_envs, 4, E.CHARACTER_FEATURES)
+    assert runner.obs.poses.shape == (PPO.num_envs, 4, 66 * len(E.OBS_POSE_FRAMES))
 
 
 def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained, tmp_path):
@@ -471,7 +473,7 @@ def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained,
 # =========================================================================== experiments.ppo
 
 
-MAIN_FLAGS = ["--num-envs", "2", "--num-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
+MAIN_FLAGS = ["--envs", "2", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "4", "--ddim-steps", "1", "--bank-size", "4", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16"]
 
@@ -538,7 +540,7 @@ def test_ppo_main_outputs(ppo_run):
     assert [int(r["env_steps"]) for r in rows] == [4, 8]
     assert all(np.isfinite(float(r["mean_reward"])) for r in rows)
     ckpt_meta = ppo_run["checkpoint_meta"]
-    assert len(ckpt_meta["rows"]) == 2 and ckpt_meta["config"]["num_updates"] == 2
+    assert len(ckpt_meta["rows"]) == 2 and ckpt_meta["config"]["ppo"]["num_updates"] == 2
 
 
 def test_ppo_main_resumes_with_more_updates(ppo_run):
@@ -556,11 +558,11 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
     policy = load_policy(ppo_run["planner"])
     network, params, meta = load_planner(ppo_run["planner"])
     model = pretrained.load_model(ppo_run["model_path"])
-    apply, net = S.net_from_model(model)
+    net = model.net()
     config = dataclasses.replace(CFG, sampler=SamplerConfig(num_steps=1))
-    scene, _ = SC.start_scene(apply, net, jax.random.PRNGKey(1), 8, config)
+    scene, _ = jax.jit(SC.start_scene, static_argnums=(2, 3))(net, jax.random.PRNGKey(1), 8, config)
     assert scene.units.shape == (2, 4)
-    scene2, clips = jax.jit(lambda n, k, s: SC.rollout(apply, n, k, s, 2, policy, config))(
+    scene2, clips = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 2, policy, config))(
         net, jax.random.PRNGKey(2), scene)
     assert_finite((scene2, clips))
     assert clips.actions.shape == (2, 2) and clips.positions.shape == (2, 8, NEW, NUM_JOINTS, 3)

@@ -14,7 +14,7 @@ from mcia import checkpoint
 from mcia import representation as rep
 from mcia.diffusion import SamplerConfig, pretrained
 from mcia.diffusion.denoiser import DenoiserConfig
-from mcia.diffusion.train import TrainConfig, train
+from mcia.diffusion.train import train, train_config_from_meta
 
 FRAMES = 8
 
@@ -38,9 +38,9 @@ def synthetic_windows(n: int = 6, frames: int = FRAMES, seed: int = 0) -> np.nda
 def train_tiny(out_dir, steps: int = 2, window: int = FRAMES) -> str:
     """A 2-step training run of a tiny denoiser; returns the path of its ``model.msgpack``."""
     data = synthetic_windows(frames=window)
-    config = TrainConfig(out=str(out_dir), window=window, width=32, blocks=1, heads=2, ffn=64, dropout=0.0,
-                         steps=steps, batch_size=4, warmup_steps=1, log_every=1, val_every=steps,
-                         ckpt_every=steps, val_windows=2, lr=1e-3)
+    config = train_config_from_meta(dict(out=str(out_dir), window=window, width=32, blocks=1, heads=2, ffn=64,
+                                         dropout=0.0, steps=steps, batch_size=4, warmup_steps=1, log_every=1,
+                                         val_every=steps, ckpt_every=steps, val_windows=2, lr=1e-3))
     train(config, data, data[:0], rep.compute_norm_stats(data), progress=False,
           extra_meta={"data": {"test_pairs": ["05", "12"]}})
     return str(out_dir / "model.msgpack")
@@ -60,7 +60,7 @@ def test_load_what_train_writes(model_path):
     raw, meta = checkpoint.load(model_path)
     assert model.config == DenoiserConfig(**meta["model"])
     assert model.config.width == 32 and model.motion_types == ("salsa",)
-    assert model.meta["step"] == 2 and model.meta["train_config"]["window"] == FRAMES
+    assert model.meta["step"] == 2 and model.meta["train_config"]["data"]["window"] == FRAMES
     for got, want in zip(_leaves(model.params), _leaves(raw["params"])):
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, want)

@@ -144,8 +144,8 @@ def test_sample_quality_end_to_end(tmp_path):
     model = train_tiny(tmp_path / "run", window=16)
     out = tmp_path / "quality"
     result = sample_quality.main([
-        "--model", model, "--out", str(out), "--samples", "4", "--steps", "2", "--animated", "2",
-        "--bvh-dir", str(duets), "--data-dir", str(tmp_path / "cache"), "--observed-frames", "5",
+        "--model", model, "--out", str(out), "--samples", "4", "--ddim-steps", "2", "--animated", "2",
+        "--data", str(duets), "--cache", str(tmp_path / "cache"), "--observed-frames", "5",
     ])
     for key in ("median_partner_hip_distance_m", "data_median_partner_hip_distance_m", "penetration_share",
                 "data_penetration_share", "foot_skating", "data_foot_skating", "bone_length_error_m",

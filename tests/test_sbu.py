@@ -98,7 +98,7 @@ def _link_sets(tmp_path: Path, sets) -> Path:
 @needs_data
 def test_dataset_split_by_set_and_masks(tmp_path):
     root = _link_sets(tmp_path, ["s01s02", "s02s01", "s03s04", "s06s04", "s07s01"])
-    dataset, path, rebuilt = prepare(DatasetConfig(bvh_dir=str(root), out=str(tmp_path / "cache"), stride=4))
+    dataset, path, rebuilt = prepare(DatasetConfig(bvh_dir=str(root), cache=str(tmp_path / "cache"), stride=4))
     assert rebuilt and path.name.startswith("sbu_")
     meta = dataset.meta
     assert meta["source"] == "sbu_kinect" and meta["classes"] == ["03", "04", "08"]
@@ -115,7 +115,7 @@ def test_dataset_split_by_set_and_masks(tmp_path):
     mask = dataset.train_mask()
     assert mask.shape == (len(dataset.train), 1, 40, 262)
     # Cached re-read gives the same masks.
-    again, _, rebuilt2 = prepare(DatasetConfig(bvh_dir=str(root), out=str(tmp_path / "cache"), stride=4))
+    again, _, rebuilt2 = prepare(DatasetConfig(bvh_dir=str(root), cache=str(tmp_path / "cache"), stride=4))
     assert not rebuilt2
     np.testing.assert_array_equal(again.train_valid, dataset.train_valid)
 

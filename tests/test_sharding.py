@@ -97,7 +97,7 @@ def test_devices_flag_may_change_on_resume():
     from experiments import ppo as main_ppo
 
     fields = {f.name for f in main_ppo.dataclasses.fields(main_ppo.MainConfig)}
-    assert "devices" in fields and "devices" in main_ppo.RESUMABLE_FIELDS
+    assert "devices" in fields and ("devices",) in main_ppo.RESUMABLE_FIELDS
     assert main_ppo.MainConfig().devices == 0
 
 
@@ -107,7 +107,8 @@ def test_scaling_benchmark_worker_gets_the_same_settings():
     from benchmarks import scaling
     from mcia.cli import parse_config
 
-    config = scaling.ScalingConfig(devices=(1, 2), tiny=True, envs=4, ddim_steps=1, order="parallel")
+    space = scaling.SpaceConfig(order="parallel", sampler=scaling.SamplerConfig(num_steps=1))
+    config = scaling.ScalingConfig(devices=(1, 2), tiny=True, envs=4, space=space)
     argv = scaling._worker_argv(config, 2)
     assert argv[1:3] == ["-m", "benchmarks.scaling"]
     worker = parse_config(scaling.ScalingConfig, argv[3:])
@@ -146,7 +147,7 @@ def test_ppo_chunk_sharded_equals_single_device(forced):
 
 def test_ppo_refuses_indivisible_env_count(forced):
     assert "num_envs 6 is not divisible by the device count 4" in forced["ppo"]["indivisible_error"]
-    assert "--num-envs 6 is not divisible by the device count 4" in forced["main_errors"]["indivisible"]
+    assert "--envs 6 is not divisible by the device count 4" in forced["main_errors"]["indivisible"]
     assert "8 devices asked for, only 4 available" in forced["main_errors"]["too_many"]
 
 
@@ -217,6 +218,7 @@ def _forced_checks() -> dict:
     from denoiser_helpers import random_denoiser_params
     from mcia import representation as rep
     from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser
+    from mcia.diffusion.net import make_net
     from mcia.diffusion.sampler import SamplerConfig
     from mcia.interaction import env as E
     from mcia.interaction import scene as SC
@@ -233,16 +235,15 @@ def _forced_checks() -> dict:
     def apply(params, x, t, c):
         return module.apply(params, x, t, c, deterministic=True)
 
-    net = S.make_net(random_denoiser_params(tiny, h + new), stats, 0, tiny.null_motion_type)
+    net = make_net(apply, random_denoiser_params(tiny, h + new), stats, 0, tiny.null_motion_type)
     mesh = sharding.make_mesh()
     out: dict = {"devices": int(mesh.devices.size), "mesh2": int(sharding.make_mesh(2).devices.size)}
 
     # (a) PPO: init and a chunk of two updates over 4 environments.
-    env = E.InteractionEnv(apply, cfg)
-    bank = E.generate_bank(apply, net, jax.random.PRNGKey(3), 2, cfg)
-    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1e8), pair_distance=jnp.float32(2.0),
-                         episode_clips=2, novelty_window=3)
-    config = ppo.PPOConfig(num_envs=4, num_steps=2, num_updates=2, update_epochs=1, num_minibatches=2, hidden=16,
+    env = E.InteractionEnv(E.EnvConfig(space=cfg, episode_clips=2, novelty_window=3, pair_distance=2.0))
+    bank = E.generate_bank(net, jax.random.PRNGKey(3), 2, cfg)
+    params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1e8))
+    config = ppo.PPOConfig(num_envs=4, rollout_steps=2, num_updates=2, update_epochs=1, num_minibatches=2, hidden=16,
                            layers=1)
     results = {}
     for name, m in (("single", None), ("sharded", mesh)):
@@ -274,17 +275,18 @@ def _forced_checks() -> dict:
     from experiments import ppo as main_ppo
 
     out["main_errors"] = {
-        "indivisible": _error(lambda: main_ppo.main(["--num-envs", "6", "--num-minibatches", "1", "--devices", "4",
+        "indivisible": _error(lambda: main_ppo.main(["--envs", "6", "--num-minibatches", "1", "--devices", "4",
                                                      "--out", os.devnull])),
         "too_many": _error(lambda: main_ppo.main(["--devices", "8", "--out", os.devnull])),
     }
 
     # (b) a scene of 16 characters (4 units): two clips of a random-policy rollout.
-    scene, _ = SC.start_scene(apply, net, jax.random.PRNGKey(0), 16, cfg)
+    start = jax.jit(SC.start_scene, static_argnums=(2, 3))
+    scene, _ = start(net, jax.random.PRNGKey(0), 16, cfg)
     key = jax.random.PRNGKey(1)
     runs = {}
     for name, m in (("single", None), ("sharded", mesh)):
-        fn = jax.jit(lambda n, k, s, m=m: SC.rollout(apply, n, k, s, 2, SC.random_policy, cfg, mesh=m))
+        fn = jax.jit(lambda n, k, s, m=m: SC.rollout(n, k, s, 2, SC.random_policy, cfg, mesh=m))
         compiled = fn.lower(net, key, scene).compile()
         runs[name] = (compiled(net, key, scene), _has_collectives(compiled))
     (a, ca), (b, cb) = runs["single"], runs["sharded"]
@@ -293,9 +295,9 @@ def _forced_checks() -> dict:
                     "single_collectives": ca, "sharded_collectives": cb,
                     "moved": bool(np.abs(np.asarray(a[0].window) - np.asarray(scene.window)).max() > 1e-3)}
     # 12 characters: 3 units on 4 devices, constrained replicated.
-    scene3, _ = SC.start_scene(apply, net, jax.random.PRNGKey(2), 12, cfg)
+    scene3, _ = start(net, jax.random.PRNGKey(2), 12, cfg)
     actions = jnp.asarray([1, 0, 2], jnp.int32)
-    clips = [jax.jit(lambda n, k, s, a, m=m: SC.scene_clip(apply, n, k, s, a, cfg, mesh=m))(net, key, scene3, actions)
+    clips = [jax.jit(lambda n, k, s, a, m=m: SC.scene_clip(n, k, s, a, cfg, mesh=m))(net, key, scene3, actions)
              for m in (None, mesh)]
     out["scene_3_units"] = {"units": int(scene3.units.shape[0]), "max_abs_diff": _max_diff(*clips, relative=False),
                             "scale": float(np.abs(np.asarray(clips[0][1])).max())}
@@ -323,7 +325,7 @@ def _forced_checks() -> dict:
 
     eval_cfg = S.SpaceConfig(observed=h, new=new, seam_blend=new, sampler=SamplerConfig(num_steps=2))
     seeds = jax.random.split(jax.random.PRNGKey(7), 4)
-    evals = [EV.make_evaluator(apply, 8, 2, SC.random_policy, eval_cfg, half=2, mesh=m) for m in (None, mesh)]
+    evals = [EV.make_evaluator(8, 2, SC.random_policy, eval_cfg, half=2, mesh=m) for m in (None, mesh)]
     plain_m, sharded_m = evals[0](net, seeds), evals[1](net, seeds)
     out["evaluation"] = {
         "max_abs_diff": _max_diff(plain_m, sharded_m, relative=False),

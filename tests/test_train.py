@@ -10,7 +10,7 @@ import pytest
 
 from mcia import checkpoint
 from mcia import representation as rep
-from mcia.diffusion.train import TrainConfig, TrainState, init_state, train
+from mcia.diffusion.train import TrainState, init_state, train, train_config_from_meta
 from mcia.diffusion.denoiser import InteractionDenoiser
 
 
@@ -36,7 +36,7 @@ def _tiny(tmp_path, **kw):
                 steps=4, batch_size=4, warmup_steps=1, log_every=1, val_every=2, ckpt_every=2,
                 val_windows=4, lr=1e-3)
     base.update(kw)
-    return TrainConfig(**base)
+    return train_config_from_meta(base)  # the flat field names are read into the nested config
 
 
 def test_loss_falls_when_overfitting_a_tiny_batch(tmp_path):
@@ -103,4 +103,4 @@ def test_other_model_config_refuses_to_resume(tmp_path):
     cfg = _tiny(tmp_path, steps=2)
     train(cfg, data, data[:0], stats, progress=False)
     with pytest.raises(ValueError, match="another model config"):
-        train(dataclasses.replace(cfg, width=64, steps=3), data, data[:0], stats, progress=False)
+        train(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, width=64), steps=3), data, data[:0], stats, progress=False)

@@ -40,12 +40,25 @@ CACHE_VERSION = 2
 DEFAULT_TEST_TRIALS = ("05", "12")
 
 
+def source_field():
+    """The source-data setting (``--data``, formerly ``--bvh-dir``), shared by every config that reads
+    the raw data."""
+    return dataclasses.field(default=str(cmu.DEFAULT_DUET_DIR), metadata={"flag": "data", "aliases": ("bvh-dir",)})
+
+
+def cache_field():
+    """The dataset-cache setting (``--cache``; ``--cache-dir`` and ``--data-cache`` are former names;
+    ``--data-dir``, which meant the cache in some commands and the source in others, is gone),
+    shared by every config that reads the windowed dataset."""
+    return dataclasses.field(default="data", metadata={"aliases": ("cache-dir", "data-cache")})
+
+
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig:
     """Where the data comes from and how it is cut into windows."""
 
-    bvh_dir: str = str(cmu.DEFAULT_DUET_DIR)  # BVH pairs, or the SBU layout (detected)
-    out: str = "data"  # cache directory (ignored by git)
+    bvh_dir: str = source_field()  # source data: BVH pairs, or the SBU layout (detected)
+    cache: str = cache_field()  # dataset cache directory (ignored by git)
     window: int = 40  # frames of features per window, at 30 fps
     stride: int = 5  # frames between window starts
     # Held-out trials (BVH: trial numbers) or participant sets (SBU); empty: the layout's default
@@ -290,7 +303,7 @@ def prepare(config: DatasetConfig = DatasetConfig(), verbose: bool = False) -> t
     for p in files:
         name = Path(p).name if layout == "duets" else str(Path(p).relative_to(root))
         digests[name] = file_digest(p)
-    path = Path(config.out) / f"{layout}_{cache_key(config, digests)}.npz"
+    path = Path(config.cache) / f"{layout}_{cache_key(config, digests)}.npz"
     if path.exists():
         try:
             return load_cached(path), path, False

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-FEATURE_DIM = 262  # InterGen's per-person frame features (SPEC §2.2)
+from mcia.representation import FEATURE_DIM
 
 
 @dataclass(frozen=True)
@@ -35,11 +35,11 @@ class DenoiserConfig:
     """Size of the denoiser. The default is sized for two CPU cores; see :meth:`intergen_preset`."""
 
     feature_dim: int = FEATURE_DIM
-    width: int = 256
-    blocks: int = 4
-    heads: int = 4
-    ffn: int = 512
-    dropout: float = 0.1
+    width: int = 256  # hidden size of every block
+    blocks: int = 4  # cooperative transformer blocks
+    heads: int = 4  # attention heads
+    ffn: int = 512  # hidden size of the feed-forward layers
+    dropout: float = 0.1  # dropout rate in training
     max_frames: int = 64  # longest window the positional embedding supports
     num_motion_types: int = 2  # e.g. salsa, boxing; index num_motion_types is the null type (CFG)
     time_embed_dim: int | None = None  # hidden size of the timestep MLP; None = width
@@ -188,6 +188,20 @@ class InteractionDenoiser(nn.Module):
         h = AdaLayerNorm(name="final_norm")(h, cond)
         # Zero-initialised output projection: the untrained model predicts x0 = 0 (the data mean).
         return nn.Dense(cfg.feature_dim, kernel_init=nn.initializers.zeros, name="output_proj")(h)
+
+
+@dataclass(frozen=True)
+class DenoiserApply:
+    """``(params, x [B, 2, F, 262], t [B], motion_type [B]) -> x0`` in inference mode.
+
+    Hashable and compared by ``config``, so it can be a static field of a pytree (``Net``): two
+    networks of one size share their compiled programs.
+    """
+
+    config: DenoiserConfig
+
+    def __call__(self, params, x: jnp.ndarray, t: jnp.ndarray, motion_type: jnp.ndarray) -> jnp.ndarray:
+        return InteractionDenoiser(self.config).apply(params, x, t, motion_type, deterministic=True)
 
 
 def init_params(config: DenoiserConfig, key: jax.Array, frames: int = 16):

@@ -24,7 +24,8 @@ import numpy as np
 
 from mcia import checkpoint
 from mcia import representation as rep
-from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser
+from mcia.diffusion.denoiser import DenoiserApply, DenoiserConfig, InteractionDenoiser
+from mcia.diffusion.net import Net, make_net
 from mcia.diffusion.sampler import DenoiseFn, SamplerConfig, make_denoise_fn, sample
 
 # The built-in model (CMU salsa duets), shipped as package data.
@@ -61,6 +62,12 @@ class TwoCharacterModel:
     @property
     def module(self) -> InteractionDenoiser:
         return InteractionDenoiser(self.config)
+
+    def net(self, motion_type: str | None = None) -> Net:
+        """The model as a :class:`~mcia.diffusion.net.Net` generating ``motion_type`` (default:
+        the model's first)."""
+        index = 0 if motion_type is None else motion_type_index(self, motion_type)
+        return make_net(DenoiserApply(self.config), self.params, self.stats, index, self.null_motion_type)
 
 
 jax.tree_util.register_dataclass(

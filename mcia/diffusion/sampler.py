@@ -8,15 +8,18 @@ One ``lax.scan`` over the DDIM steps; each step:
     x0 = x0 + s · ∇_x0 J(x0)            # guide (gradient w.r.t. x0 only, never through g)
     x_{u−1} = DDIM(x_u, x0, u)
 
-:func:`sample` draws one two-person window; ``jax.vmap`` it over groups. The three per-step
-pieces are public so that a caller (e.g. a Jacobi scheme guiding all groups against each
-other's current x0) can build its own scan from them.
+:func:`denoise_step` is that step for a batch of windows and :func:`denoise_loop` the scan over
+it; :func:`sample` draws one two-person window with them (``jax.vmap`` it over groups), and a
+caller that guides all its windows against each other's current x0 (the interaction space's
+Jacobi order) passes its own ``guide_batch`` to the same loop.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Callable
+import functools
+from typing import Callable, NamedTuple
 
 import chex
 import jax
@@ -24,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia import representation as rep
+from mcia.diffusion.denoiser import DenoiserApply
 from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps
 
 # denoise_fn(x [B, 2, F, 262], t [B] int, motion_type [B] int) -> x0 [B, 2, F, 262]
@@ -34,29 +38,24 @@ GuidanceFn = Callable[[jnp.ndarray], jnp.ndarray]
 
 @dataclass(frozen=True)
 class SamplerConfig:
-    """DDIM sampler settings (static: changing one recompiles)."""
+    """DDIM sampler settings (static: changing one recompiles). How strongly a caller guides and
+    whether it blends seams are the caller's settings (``SpaceConfig.guidance_scale``,
+    ``SpaceConfig.seam_blend``), passed to :func:`sample` as ``guidance_scale`` and ``align``."""
 
-    num_steps: int = 20  # DDIM steps over the 1000 training steps (InterGen: 50); 20 keeps CPU cheap
+    # DDIM steps over the 1000 training steps (InterGen: 50); 20 keeps the CPU cheap
+    num_steps: int = dataclasses.field(default=20, metadata={"flag": "ddim-steps"})
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
-    guidance_scale: float = 1.0  # s in x0 + s · ∇J(x0)
     eta: float = 0.0  # DDIM stochasticity; 0 = deterministic given the initial noise
     # Feed the observed entries to the network clean (not noised) at every step, as models trained
     # with observed-prefix conditioning (TrainConfig.prefix_prob > 0) saw them. False is plain
     # replacement inpainting, which leaves a jump at the seam (docs/DECISIONS.md).
     clean_observed: bool = True
-    # Seam blending (frames; 0 = off): after inpainting, each person's generated frames are moved
-    # to continue from its last observed frame — the offset at the seam (root on the ground plane,
-    # and each joint's residual) fades out with a smoothstep over this many frames, so position
-    # and velocity are continuous at the seam. Needs the normalisation stats (``sample(stats=)``).
-    seam_blend: int = 0
 
     def __post_init__(self):
         if self.num_steps < 1:
             raise ValueError(f"SamplerConfig: num_steps must be >= 1, got {self.num_steps}")
         if self.eta < 0.0:
             raise ValueError(f"SamplerConfig: eta must be >= 0, got {self.eta}")
-        if self.seam_blend < 0:
-            raise ValueError(f"SamplerConfig: seam_blend must be >= 0 frames, got {self.seam_blend}")
 
 
 def predict_x0(
@@ -67,23 +66,22 @@ def predict_x0(
     cfg_scale: float = 1.0,
     null_motion_type: int | None = None,
 ) -> jnp.ndarray:
-    """``x0 = g(x_t, t)`` for one window ``x_t [2, F, 262]``; t, motion_type int scalars.
+    """``x0 = g(x_t, t)`` for a batch of windows ``x_t [B, 2, F, 262]`` at one step ``t`` (int
+    scalar), motion types ``[B]`` int.
 
     With ``cfg_scale != 1``: ``x0_uncond + cfg_scale · (x0_cond − x0_uncond)``, both from ONE
-    network call on a batch of two (conditional, null type).
+    network call on a batch of 2B (conditional, null type).
     """
-    t = jnp.asarray(t, jnp.int32)
-    motion_type = jnp.asarray(motion_type, jnp.int32)
+    b = x_t.shape[0]
+    tt = jnp.full((b,), t, jnp.int32)
+    motion_type = jnp.broadcast_to(jnp.asarray(motion_type, jnp.int32), (b,))
     if cfg_scale == 1.0:
-        return denoise_fn(x_t[None], t[None], motion_type[None])[0]
+        return denoise_fn(x_t, tt, motion_type)
     if null_motion_type is None:
         raise ValueError("predict_x0: cfg_scale != 1 needs null_motion_type (DenoiserConfig.null_motion_type)")
-    both = denoise_fn(
-        jnp.stack([x_t, x_t]),
-        jnp.stack([t, t]),
-        jnp.stack([motion_type, jnp.asarray(null_motion_type, jnp.int32)]),
-    )
-    x0_cond, x0_uncond = both[0], both[1]
+    null = jnp.full((b,), null_motion_type, jnp.int32)
+    both = denoise_fn(jnp.concatenate([x_t, x_t]), jnp.concatenate([tt, tt]), jnp.concatenate([motion_type, null]))
+    x0_cond, x0_uncond = both[:b], both[b:]
     return x0_uncond + cfg_scale * (x0_cond - x0_uncond)
 
 
@@ -172,6 +170,86 @@ def align_to_observed(x0: jnp.ndarray, observed: jnp.ndarray, mask: jnp.ndarray,
     return rep.normalize(aligned, stats)
 
 
+def seam_aligner(observed: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStats, blend: int) -> Callable:
+    """``x0 [B, 2, F, 262] -> x0`` blended onto each window's observed prefix (:func:`align_to_observed`)
+    over ``blend`` frames; observed, mask ``[B, 2, F, ...]``. The identity when ``blend`` is 0."""
+    if not blend:
+        return lambda x0: x0
+    return lambda x0: jax.vmap(lambda x, o, m: align_to_observed(x, o, m, stats, blend))(x0, observed, mask)
+
+
+def denoise_step(
+    denoise_fn: DenoiseFn,
+    schedule: Schedule,
+    config: SamplerConfig,
+    x_t: jnp.ndarray,
+    t: jnp.ndarray,
+    t_prev: jnp.ndarray,
+    key: jax.Array,
+    observed: jnp.ndarray,
+    mask: jnp.ndarray,
+    motion_type: jnp.ndarray,
+    null_motion_type: int | None = None,
+    guide_batch: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+    align: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """One step of Algorithm 1 for a batch of windows: predict x0 (one network call for the
+    batch), inpaint, align, guide, DDIM.
+
+    x_t, observed, mask: ``[B, 2, F, 262]``; t, t_prev int scalars (``t_prev < 0``: the last
+    step); motion_type ``[B]``; guide_batch: ``x0 [B, ...] -> guided x0`` (e.g. each window
+    guided by :func:`guide`, or a Jacobi scheme guiding all windows against each other's
+    current x0); align: ``x0 -> x0`` (:func:`seam_aligner`). -> (x_{t_prev}, x0) ``[B, 2, F, 262]``.
+    """
+    x_in = inpaint(x_t, observed, mask) if config.clean_observed else x_t
+    x0 = inpaint(predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type), observed, mask)
+    if align is not None:
+        x0 = align(x0)
+    if guide_batch is not None:
+        x0 = guide_batch(x0)
+    noise = jax.random.normal(key, x_t.shape, x_t.dtype) if config.eta > 0.0 else None
+    return ddim_step(schedule, x_t, x0, t, t_prev, config.eta, noise), x0
+
+
+class Denoised(NamedTuple):
+    """The sampler's result: ``x0`` (blended onto the observed frames if an ``align`` was given)
+    and ``raw``, the same before the final blend — what the seam looked like as the model made it."""
+
+    x0: jnp.ndarray
+    raw: jnp.ndarray
+
+
+def denoise_loop(
+    denoise_fn: DenoiseFn,
+    schedule: Schedule,
+    config: SamplerConfig,
+    key: jax.Array,
+    observed: jnp.ndarray,
+    mask: jnp.ndarray,
+    motion_type: jnp.ndarray,
+    null_motion_type: int | None = None,
+    guide_batch: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+    align: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+) -> Denoised:
+    """The whole chain for a batch ``observed, mask [B, 2, F, 262]``: one ``lax.scan`` of
+    :func:`denoise_step` over the DDIM steps, from noise drawn with ``key``. -> :class:`Denoised`."""
+    timesteps = ddim_timesteps(schedule.num_steps, config.num_steps)
+    previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
+    noise_key, step_key = jax.random.split(key)
+    steps = (jnp.asarray(timesteps), jnp.asarray(previous), jax.random.split(step_key, config.num_steps))
+
+    def step(x_t, inputs):
+        t, t_prev, k = inputs
+        x_prev, _ = denoise_step(denoise_fn, schedule, config, x_t, t, t_prev, k, observed, mask, motion_type,
+                                 null_motion_type, guide_batch, align)
+        return x_prev, None
+
+    x_start = jax.random.normal(noise_key, observed.shape, jnp.float32)
+    x0, _ = jax.lax.scan(step, x_start, steps)
+    raw = inpaint(x0, observed, mask)
+    return Denoised(raw if align is None else align(raw), raw)
+
+
 def sample(
     denoise_fn: DenoiseFn,
     key: jax.Array,
@@ -183,15 +261,20 @@ def sample(
     schedule: Schedule | None = None,
     null_motion_type: int | None = None,
     guidance_precondition: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+    guidance_scale: float = 1.0,
+    align_blend: int = 0,
     stats: rep.NormStats | None = None,
-) -> jnp.ndarray:
+    return_raw: bool = False,
+):
     """Draw one two-person window by DDIM with inpainting and guidance (Algorithm 1).
 
     observed: ``[2, F, 262]`` normalised features (anything where unobserved); mask: ``[2, F, 262]``
     or broadcastable (e.g. ``[2, F, 1]``), 1 on observed entries (a virtual partner: all 0);
-    motion_type: int scalar; guidance_fn: ``[2, F, 262] -> scalar`` to maximise, or None (no
-    guidance is compiled). ``null_motion_type`` is required when ``config.cfg_scale != 1``.
-    Returns x0 ``[2, F, 262]``, equal to ``observed`` exactly where ``mask == 1``.
+    motion_type: int scalar; guidance_fn: ``[2, F, 262] -> scalar`` to maximise, stepped by
+    ``guidance_scale`` (s), or None (no guidance is compiled); align_blend: seam blending frames
+    (:func:`align_to_observed`; needs ``stats``). ``null_motion_type`` is required when
+    ``config.cfg_scale != 1``. Returns x0 ``[2, F, 262]``, equal to ``observed`` exactly where
+    ``mask == 1`` (with ``return_raw``: :class:`Denoised` of such windows, ``raw`` un-blended).
     Deterministic per key; ``jax.vmap`` over (key, observed, mask, motion_type) for many groups.
     """
     observed = jnp.asarray(observed, jnp.float32)
@@ -199,33 +282,21 @@ def sample(
     motion_type = jnp.asarray(motion_type, jnp.int32)
     chex.assert_rank(motion_type, 0)
     schedule = cosine_schedule() if schedule is None else schedule
-    if config.seam_blend and stats is None:
-        raise ValueError("sample: SamplerConfig.seam_blend needs the normalisation stats (stats=)")
-    align = (lambda x: align_to_observed(x, observed, mask, stats, config.seam_blend)) if config.seam_blend else (lambda x: x)
-
-    timesteps = ddim_timesteps(schedule.num_steps, config.num_steps)
-    previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
-    noise_key, step_key = jax.random.split(key)
-    steps = (jnp.asarray(timesteps), jnp.asarray(previous), jax.random.split(step_key, config.num_steps))
-
-    def step(x_t, inputs):
-        t, t_prev, k = inputs
-        x_in = inpaint(x_t, observed, mask) if config.clean_observed else x_t
-        x0 = predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type)
-        x0 = align(inpaint(x0, observed, mask))
-        if guidance_fn is not None:
-            x0 = guide(x0, guidance_fn, config.guidance_scale, mask, guidance_precondition)
-        noise = jax.random.normal(k, x_t.shape, x_t.dtype) if config.eta > 0.0 else None
-        return ddim_step(schedule, x_t, x0, t, t_prev, config.eta, noise), None
-
-    x_start = jax.random.normal(noise_key, observed.shape, jnp.float32)
-    x0, _ = jax.lax.scan(step, x_start, steps)
-    return align(inpaint(x0, observed, mask))
+    if align_blend and stats is None:
+        raise ValueError("sample: seam blending (align_blend) needs the normalisation stats (stats=)")
+    align = seam_aligner(observed[None], mask[None], stats, align_blend) if align_blend else None
+    guide_batch = None
+    if guidance_fn is not None:
+        guide_batch = lambda x0: guide(x0[0], guidance_fn, guidance_scale, mask, guidance_precondition)[None]  # noqa: E731
+    out = denoise_loop(denoise_fn, schedule, config, key, observed[None], mask[None], motion_type[None],
+                       null_motion_type, guide_batch, align)
+    out = Denoised(out.x0[0], out.raw[0])
+    return out if return_raw else out.x0
 
 
 def make_denoise_fn(model, params) -> DenoiseFn:
     """``(x, t, motion_type) -> x0`` from a flax denoiser and its parameters (inference mode)."""
-    return lambda x, t, c: model.apply(params, x, t, c, deterministic=True)
+    return functools.partial(DenoiserApply(model.config), params)
 
 
 def make_sampler(

@@ -22,6 +22,7 @@ import optax
 
 from mcia import checkpoint
 from mcia import representation as rep
+from mcia.data.dataset import DatasetConfig
 from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser, count_params
 from mcia.diffusion.losses import LossTerms, LossWeights, diffusion_loss
 from mcia.diffusion.schedule import Schedule, cosine_schedule, q_sample
@@ -31,52 +32,58 @@ from mcia.diffusion.schedule import Schedule, cosine_schedule, q_sample
 class TrainConfig:
     """Everything a training run depends on; mirrored one to one on the command line."""
 
-    out: str = "runs/diffusion"
-    bvh_dir: str = "../shared/data/cmu_duets"
-    data_dir: str = "data"
-    window: int = 40
-    stride: int = 5
-    motion_type: str = "salsa"
-    classes: tuple[str, ...] = ("03", "04", "08")  # SBU classes, when bvh_dir is the SBU layout
-    # model
-    width: int = 256
-    blocks: int = 4
-    heads: int = 4
-    ffn: int = 512
-    dropout: float = 0.1
-    # optimisation (SPEC §3)
-    steps: int = 20000
-    batch_size: int = 32
-    lr: float = 1e-4
-    warmup_steps: int = 500
-    weight_decay: float = 2e-5
-    grad_clip: float = 0.5
+    out: str = "runs/diffusion"  # run directory (checkpoint, log, model); rerun to resume
+    data: DatasetConfig = DatasetConfig()
+    # The network's size; its motion types and longest window are set from the data.
+    model: DenoiserConfig = dataclasses.field(default=DenoiserConfig(), metadata={
+        "omit": ("feature_dim", "max_frames", "num_motion_types")})
+    motion_type: str = "salsa"  # name of the data's motion type (the SBU loader's: fighting)
+    # optimisation
+    steps: int = dataclasses.field(default=20000, metadata={"flag": "train-steps", "aliases": ("steps",)})
+    batch_size: int = 32  # windows per step
+    lr: float = 1e-4  # AdamW peak learning rate
+    warmup_steps: int = 500  # steps of linear learning-rate warm-up
+    weight_decay: float = 2e-5  # AdamW weight decay
+    grad_clip: float = 0.5  # global gradient-norm clip
     cfg_drop: float = 0.1  # share of samples trained with the null motion type
     # Observed-prefix conditioning (what inpainting needs): this share of samples gets its first
     # prefix_frames frames clean in the network input (3/4 of them for both persons, 1/4 for one
     # person: a virtual partner), as the sampler gives observed frames (SamplerConfig.clean_observed).
     prefix_prob: float = 0.5
-    prefix_frames: int = 10
+    prefix_frames: int = 10  # observed frames of a prefix-conditioned sample
     init_from: str = ""  # a model.msgpack to start from (fine-tuning); "" = random initialisation
-    ema_decay: float = 0.999
-    diffusion_steps: int = 1000
+    ema_decay: float = 0.999  # decay of the parameters' moving average (what sampling uses)
+    diffusion_steps: int = 1000  # steps of the noise schedule
     # bookkeeping
-    log_every: int = 50
-    val_every: int = 500
-    ckpt_every: int = 500
-    val_windows: int = 256
-    seed: int = 0
+    log_every: int = 50  # steps between log rows
+    val_every: int = 500  # steps between validation losses
+    ckpt_every: int = 500  # steps between checkpoints
+    val_windows: int = 256  # held-out windows of the validation loss
+    seed: int = 0  # PRNG seed (initialisation, batches, noise)
 
     def denoiser_config(self, num_motion_types: int = 1) -> DenoiserConfig:
-        return DenoiserConfig(
-            width=self.width,
-            blocks=self.blocks,
-            heads=self.heads,
-            ffn=self.ffn,
-            dropout=self.dropout,
-            max_frames=max(64, self.window),
-            num_motion_types=num_motion_types,
-        )
+        """The network's config for data with ``num_motion_types`` motion types."""
+        return dataclasses.replace(self.model, max_frames=max(64, self.data.window),
+                                   num_motion_types=num_motion_types)
+
+
+# Fields of the flat training config of earlier releases (shipped models' metadata) -> where they live now.
+_FLAT_FIELDS = {"bvh_dir": ("data", "bvh_dir"), "data_dir": ("data", "cache"), "window": ("data", "window"),
+                "stride": ("data", "stride"), "classes": ("data", "classes"), "width": ("model", "width"),
+                "blocks": ("model", "blocks"), "heads": ("model", "heads"), "ffn": ("model", "ffn"),
+                "dropout": ("model", "dropout")}
+
+
+def train_config_from_meta(values: dict) -> TrainConfig:
+    """The :class:`TrainConfig` a model's metadata records (``meta["train_config"]``), in the
+    nested layout or the flat one of earlier releases."""
+    from mcia.cli import config_from_dict
+
+    nested: dict = {k: v for k, v in values.items() if k not in _FLAT_FIELDS}
+    for key, (group, name) in _FLAT_FIELDS.items():
+        if key in values:
+            nested.setdefault(group, {})[name] = values[key]
+    return config_from_dict(TrainConfig, nested)
 
 
 class TrainState(NamedTuple):
@@ -108,7 +115,7 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 def init_state(config: TrainConfig, model: InteractionDenoiser, key: jax.Array) -> TrainState:
     k_init, k_run = jax.random.split(key)
-    x = jnp.zeros((1, 2, config.window, rep.FEATURE_DIM), jnp.float32)
+    x = jnp.zeros((1, 2, config.data.window, rep.FEATURE_DIM), jnp.float32)
     params = model.init(k_init, x, jnp.zeros((1,), jnp.int32), jnp.zeros((1,), jnp.int32), deterministic=True)
     opt_state = make_optimizer(config).init(params)
     return TrainState(jnp.zeros((), jnp.int32), params, params, opt_state, k_run)

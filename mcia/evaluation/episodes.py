@@ -115,32 +115,32 @@ class Episode(NamedTuple):
     positions: jax.Array  # [T, C, w, 22, 3]
     partner: jax.Array  # [T, C]
     real: jax.Array  # [C]
+    raw_positions: jax.Array  # [T, C, w, 22, 3] the same before seam blending (as the model made them)
 
 
-def run_episode(apply, net, key: jax.Array, characters: int, clips: int, policy, config: SpaceConfig,
-                capacity: int | None = None, spacing: float = 2.5, facing: str = "random",
+def run_episode(net, key: jax.Array, characters: int, clips: int, policy, config: SpaceConfig,
+                capacity: int | None = None, spacing: float = SC.PAIR_SPACING, facing: str = "random",
                 mesh=None) -> Episode:
     """One episode of ``clips`` clips (the first generated unobserved on the grid). Pure in
     ``key``; ``policy`` is ``(key, scene) -> actions [U]``."""
     if clips < 2:
         raise ValueError(f"an episode needs at least 2 clips (one transition), got {clips}")
     k_start, k_roll = jax.random.split(key)
-    scene, first = SC.start_scene(apply, net, k_start, characters, config, capacity, spacing, facing)
-    scene, rest = SC.rollout(apply, net, k_roll, scene, clips - 1, policy, config, mesh=mesh)
-    positions = jnp.concatenate([first.positions, rest.positions], axis=0)
-    partner = jnp.concatenate([first.partner, rest.partner], axis=0)
-    return Episode(positions, partner, scene.real)
+    scene, first = SC.start_scene(net, k_start, characters, config, capacity, spacing, facing)
+    scene, rest = SC.rollout(net, k_roll, scene, clips - 1, policy, config, mesh=mesh)
+    both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b], axis=0), first, rest)
+    return Episode(both.positions, both.partner, scene.real, both.raw_positions)
 
 
-def make_evaluator(apply, characters: int, clips: int, policy, config: SpaceConfig, capacity: int | None = None,
-                   spacing: float = 2.5, facing: str = "random", half: int = TS_HALF, keep_episodes: bool = False,
-                   mesh=None):
+def make_evaluator(characters: int, clips: int, policy, config: SpaceConfig, capacity: int | None = None,
+                   spacing: float = SC.PAIR_SPACING, facing: str = "random", half: int = TS_HALF,
+                   keep_episodes: bool = False, mesh=None):
     """``evaluate(net, keys [K]) -> EpisodeMetrics`` with a leading ``[K]`` axis (and the
     episodes when ``keep_episodes``): one ``jit`` of ``vmap`` over seeds. With a ``mesh`` the
     seed axis is split over its devices (K must be a multiple of the device count)."""
 
     def one(net, key):
-        ep = run_episode(apply, net, key, characters, clips, policy, config, capacity, spacing, facing)
+        ep = run_episode(net, key, characters, clips, policy, config, capacity, spacing, facing)
         metrics = episode_metrics(ep.positions, ep.partner, ep.real, half)
         return (metrics, ep) if keep_episodes else metrics
 

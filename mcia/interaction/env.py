@@ -1,39 +1,61 @@
-"""Transition planning as an MDP (SPEC §5), gymnax style: ``reset`` and ``step`` are pure
-functions of ``(key, state, action, params)`` over pytree state, with auto-reset.
+"""Transition planning as an MDP (the paper's Sec. 5), gymnax-shaped: ``reset(key, params)`` and
+``step(key, state, action, params)`` are pure functions over pytree state; ``step`` is
+``step_env`` followed by the auto-reset; ``default_params``, ``action_space`` and
+``observation_space`` are gymnax's, so gymnax wrappers plug in.
 
 One environment is one four-character planning unit. ``reset`` places two pairs in the world:
 their first clips come from a bank of windows the model generated with nothing observed
 (drawn once, ahead of training, so that the auto-reset inside ``step`` costs a gather rather
-than a second generation), each placed at a random position and heading. ``step`` generates the
-unit's next clip under the chosen re-grouping with the interaction space.
-
-Reward ``r = r_smooth + r_div``:
-
-- ``r_smooth = exp(-D / sigma^2)`` with ``D`` the mean over the unit's characters, joints and
-  the ten frames around the seam (five each side) of ``|acc[f+1] - acc[f]|^2``, acceleration in
-  m/s^2; ``sigma^2`` is the data's mean of ``D`` over the same frames (recorded in
-  ``EnvParams``), so typical mocap smoothness scores ``exp(-1)``.
-- ``r_div = 1`` when the chosen re-grouping is not among the ``novelty_window`` previous
-  groupings of the episode (the initial one included), else 0.
+than a second generation), each placed at a random position and heading. ``step_env`` generates
+the unit's next clip under the chosen re-grouping with the interaction space, and
+:func:`reward` scores it (eqs. 13-15).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple
+import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
+from gymnax.environments import spaces
 
 from mcia import representation as rep
-from mcia.data.skeleton import PELVIS
+from mcia.data.skeleton import FPS, PELVIS
+from mcia.diffusion import sampler as smp
+from mcia.diffusion.net import Net
+from mcia.diffusion.sampler import SamplerConfig
 from mcia.interaction import groups as G
-from mcia.interaction.space import Net, SpaceConfig, Targets, unit_clip
+from mcia.interaction.guidance import Targets
+from mcia.interaction.space import SpaceConfig, unit_clip
 
-FPS = 30.0
 SEAM_HALF = 5  # frames each side of the seam in r_smooth ("ten frames at the transition")
+# The planner's world: the interaction space at 8 DDIM steps (an update then costs ~8 s on two
+# cores; generation uses the sampler's 20). Table 1 judges the planner in this same space.
+PLANNING_SPACE = SpaceConfig(sampler=SamplerConfig(num_steps=8))
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static settings of the planning environment (changing one recompiles)."""
+
+    space: SpaceConfig = PLANNING_SPACE  # the interaction space the planner acts in
+    episode_clips: int = 6  # clips generated per episode after the first
+    novelty_window: int = G.NOVELTY_WINDOW  # previous groupings r_div (eq. 15) compares with
+    pair_distance: float = 1.5  # metres between the two pairs' origins at reset
+    bank_size: int = 32  # first-clip windows generated ahead of training
+    matchings_only: bool = False  # only the three perfect matchings (no singles)
+
+    def __post_init__(self):
+        if self.episode_clips < 1 or self.novelty_window < 1 or self.bank_size < 1:
+            raise ValueError(f"EnvConfig: episode_clips, novelty_window and bank_size must be >= 1, got "
+                             f"{self.episode_clips}, {self.novelty_window}, {self.bank_size}")
+
+    @property
+    def num_actions(self) -> int:
+        return G.NUM_MATCHINGS if self.matchings_only else G.NUM_ACTIONS
 
 
 @struct.dataclass
@@ -42,11 +64,7 @@ class EnvParams:
 
     net: Net
     bank: jax.Array  # [B, 2, W, 262] canonical first-clip windows (generated unobserved)
-    smooth_sigma2: jax.Array  # data's mean seam jerk energy D
-    pair_distance: jax.Array  # metres between the two pairs' origins at reset
-    episode_clips: int = struct.field(pytree_node=False, default=8)
-    novelty_window: int = struct.field(pytree_node=False, default=3)
-    matchings_only: bool = struct.field(pytree_node=False, default=False)
+    smooth_sigma2: jax.Array  # sigma^2 of r_smooth (eq. 14), see calibrate_smooth_sigma2
 
 
 class EnvState(NamedTuple):
@@ -57,23 +75,30 @@ class EnvState(NamedTuple):
     episode_return: jax.Array
 
 
+OBS_POSE_FRAMES = (-1, -6)  # frames of the last clip whose poses the observation carries
+
+
 class Observation(NamedTuple):
     """The unit's last clip in the unit's own frame (translation and rotation free)."""
 
-    characters: jax.Array  # [4, D] per-character features
+    pelvis: jax.Array  # [4, 2] horizontal pelvis position at the last frame (m)
+    facing: jax.Array  # [4, 2] horizontal facing direction at the last frame (unit)
+    velocity: jax.Array  # [4, 2] horizontal pelvis velocity over the last 5 frames (m/s)
+    poses: jax.Array  # [4, 66 * len(OBS_POSE_FRAMES)] pelvis-relative joints at OBS_POSE_FRAMES (m)
     partner: jax.Array  # [4, 4] 1 where two characters are partners now
     recent: jax.Array  # [10] how often each re-grouping was used in the novelty window
     progress: jax.Array  # [] t / episode_clips
 
-
-OBS_POSE_FRAMES = (-1, -6)  # frames of the last clip whose poses the observation carries
-CHARACTER_FEATURES = 2 + 2 + 2 + 66 * len(OBS_POSE_FRAMES)
+    @property
+    def characters(self) -> jax.Array:
+        """Every per-character feature side by side, ``[4, 6 + 66 * len(OBS_POSE_FRAMES)]``."""
+        return jnp.concatenate([self.pelvis, self.facing, self.velocity, self.poses], axis=-1)
 
 
 def seam_jerk_energy(positions: jax.Array, seam: int, half: int = SEAM_HALF) -> jax.Array:
     """``D``: mean ``|acc[f+1] - acc[f]|^2`` (m/s^2) over joints and frames ``seam - half ..
     seam + half``. positions ``[..., F, 22, 3]`` -> ``[...]``."""
-    acc = (positions[..., 2:, :, :] - 2 * positions[..., 1:-1, :, :] + positions[..., :-2, :, :]) * FPS**2
+    acc = (positions[..., 2:, :, :] - 2 * positions[..., 1:-1, :, :] + positions[..., :-2, :, :]) * float(FPS) ** 2
     d = acc[..., 1:, :, :] - acc[..., :-1, :, :]  # d[k] relates frames k+1, k+2
     lo = max(seam - half - 1, 0)
     hi = seam + half - 1
@@ -94,101 +119,137 @@ def observe(state: EnvState, episode_clips: int) -> Observation:
     pos = rep.features_to_positions(state.window)  # [4, W, 22, 3]
     frame = unit_frame(pos[:, -1])
     local = rep.to_canonical(pos, frame)
-    pelvis = local[:, -1, PELVIS, jnp.array([0, 2])]
-    facing = rep.facing_direction(local[:, -1])[:, jnp.array([0, 2])]
-    velocity = (local[:, -1, PELVIS] - local[:, -6, PELVIS])[:, jnp.array([0, 2])] * (FPS / 5.0)
+    xz = jnp.array([0, 2])
+    velocity = (local[:, -1, PELVIS] - local[:, -6, PELVIS])[:, xz] * (float(FPS) / 5.0)
     poses = [(local[:, f] - local[:, f, PELVIS:PELVIS + 1] * jnp.array([1.0, 0.0, 1.0])).reshape(4, -1)
              for f in OBS_POSE_FRAMES]
-    characters = jnp.concatenate([pelvis, facing, velocity] + poses, axis=-1)
     p = jnp.asarray(G.PARTNER)[state.action]
     partner = (p[:, None] == jnp.arange(4)[None, :]).astype(jnp.float32)
     valid = state.recent >= 0
     recent = jnp.sum((state.recent[:, None] == jnp.arange(G.NUM_ACTIONS)[None]) * valid[:, None], axis=0)
-    return Observation(characters, partner, recent.astype(jnp.float32),
-                       state.t.astype(jnp.float32) / episode_clips)
+    return Observation(local[:, -1, PELVIS, xz], rep.facing_direction(local[:, -1])[:, xz], velocity,
+                       jnp.concatenate(poses, axis=-1), partner, recent.astype(jnp.float32),
+                       jnp.minimum(state.t, episode_clips).astype(jnp.float32) / episode_clips)
 
 
-def place_first_clip(key: jax.Array, params: EnvParams) -> jax.Array:
+def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) -> jax.Array:
     """Two bank windows placed in the world: pair 0 at the origin, pair 1 ``pair_distance`` away
     in a random direction, each with a random heading. -> ``[4, W, 262]`` world features."""
     k_pick, k_yaw, k_dir = jax.random.split(key, 3)
     pick = jax.random.randint(k_pick, (2,), 0, params.bank.shape[0])
     yaw = jax.random.uniform(k_yaw, (2,), minval=-jnp.pi, maxval=jnp.pi)
     direction = jax.random.uniform(k_dir, (), minval=-jnp.pi, maxval=jnp.pi)
-    offset = params.pair_distance * jnp.array([jnp.sin(direction), 0.0, jnp.cos(direction)])
+    offset = pair_distance * jnp.array([jnp.sin(direction), 0.0, jnp.cos(direction)])
     origins = jnp.stack([jnp.zeros(3), offset])
     windows = jax.vmap(lambda w, y, o: rep.features_to_world(w, rep.CanonicalFrame(y, o)))(
         params.bank[pick], yaw, origins)  # [2 pairs, 2, W, 262]
     return windows.reshape((4,) + windows.shape[2:])
 
 
-class InteractionEnv:
-    """The environment; holds only static things (the network's apply and the space config)."""
+def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
+           smooth_sigma2: jax.Array) -> tuple[jax.Array, dict]:
+    """The planner's reward for a unit's new clip (eqs. 13-15): ``r = r_smooth + r_div``,
 
-    def __init__(self, apply, config: SpaceConfig):
-        self.apply = apply
+        r_smooth = exp(-D / sigma^2)                                              (eq. 14)
+        D = mean over characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
+        r_div = 1 if action is not among the unit's recent groupings, else 0      (eq. 15)
+
+    acc in m/s^2 of the world joint positions. window ``[4, W, 262]`` world features whose
+    frame ``seam`` is the first generated one; recent ``[K]`` (-1 = none). -> (r, parts).
+    """
+    d = jnp.mean(seam_jerk_energy(rep.features_to_positions(window), seam))
+    r_smooth = jnp.exp(-d / smooth_sigma2)
+    r_div = (~(recent == action).any()).astype(jnp.float32)
+    return r_smooth + r_div, {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d}
+
+
+class InteractionEnv:
+    """The environment; holds only static things (its :class:`EnvConfig`)."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
         self.config = config
+
+    @property
+    def space(self) -> SpaceConfig:
+        return self.config.space
 
     @property
     def num_actions(self) -> int:
         return G.NUM_ACTIONS
 
-    def reset(self, key: jax.Array, params: EnvParams) -> tuple[Observation, EnvState]:
-        window = place_first_clip(key, params)
-        state = EnvState(window, jnp.int32(0), jnp.full((params.novelty_window,), -1, jnp.int32).at[0].set(0),
-                         jnp.int32(0), jnp.float32(0.0))
-        return observe(state, params.episode_clips), state
+    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        return spaces.Discrete(G.NUM_ACTIONS)
 
-    def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
-        """-> (obs, state, reward, done, info); auto-resets when the episode ends."""
-        k_clip, k_reset = jax.random.split(key)
+    def observation_space(self, params: EnvParams | None = None) -> spaces.Dict:
+        per = lambda d, lo=-jnp.inf, hi=jnp.inf: spaces.Box(lo, hi, (G.NUM_CHARACTERS, d), jnp.float32)  # noqa: E731
+        return spaces.Dict({
+            "pelvis": per(2), "facing": per(2, -1.0, 1.0), "velocity": per(2),
+            "poses": per(66 * len(OBS_POSE_FRAMES)), "partner": per(G.NUM_CHARACTERS, 0.0, 1.0),
+            "recent": spaces.Box(0.0, float(self.config.novelty_window), (G.NUM_ACTIONS,), jnp.float32),
+            "progress": spaces.Box(0.0, 1.0, (), jnp.float32),
+        })
+
+    @functools.cached_property
+    def default_params(self) -> EnvParams:
+        """Parameters from the shipped two-character model (generates the first-clip bank and
+        calibrates sigma^2: tens of seconds on a CPU, once per environment object)."""
+        from mcia.diffusion import pretrained
+
+        return make_params(self, pretrained.load_default().net(), jax.random.PRNGKey(77), jax.random.PRNGKey(78))
+
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[Observation, EnvState]:
+        window = place_first_clip(key, params, self.config.pair_distance)
+        recent = jnp.full((self.config.novelty_window,), -1, jnp.int32).at[0].set(0)
+        state = EnvState(window, jnp.int32(0), recent, jnp.int32(0), jnp.float32(0.0))
+        return observe(state, self.config.episode_clips), state
+
+    def step_env(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+        """The unit's next clip under ``action``. -> (obs, state, reward, done, info)."""
+        space = self.config.space
         action = jnp.asarray(action, jnp.int32)
-        if params.matchings_only:
+        if self.config.matchings_only:
             action = jnp.minimum(action, G.NUM_MATCHINGS - 1)
-        history = state.window[:, -self.config.observed:]
-        none = Targets(jnp.zeros((0, self.config.window, 2)), jnp.zeros((0,)))
-        clip = unit_clip(self.apply, params.net, k_clip, history, jnp.ones(4), action, none, self.config)
-        window = clip.windows
-        seam = self.config.observed
-        d = jnp.mean(seam_jerk_energy(rep.features_to_positions(window), seam))
-        r_smooth = jnp.exp(-d / params.smooth_sigma2)
-        r_div = (~(state.recent == action).any()).astype(jnp.float32)
-        reward = r_smooth + r_div
+        history = state.window[:, -space.observed:]
+        none = Targets(jnp.zeros((0, space.window, 2)), jnp.zeros((0,)))
+        clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
+        r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2)
         recent = jnp.concatenate([action[None], state.recent[:-1]])
         t = state.t + 1
-        done = t >= params.episode_clips
-        stepped = EnvState(window, action, recent, t, state.episode_return + reward)
-        _, fresh = self.reset(k_reset, params)
-        next_state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
-        info = {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d,
-                "episode_return": stepped.episode_return, "transitions": G.transitions(state.action, action)}
-        return observe(next_state, params.episode_clips), next_state, reward, done, info
+        done = t >= self.config.episode_clips
+        stepped = EnvState(clip.windows, action, recent, t, state.episode_return + r)
+        info = dict(parts, episode_return=stepped.episode_return, transitions=G.transitions(state.action, action))
+        return observe(stepped, self.config.episode_clips), stepped, r, done, info
+
+    def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+        """``step_env``, then the auto-reset when the episode ends. -> (obs, state, reward, done, info)."""
+        k_step, k_reset = jax.random.split(key)
+        obs_step, stepped, r, done, info = self.step_env(k_step, state, action, params)
+        obs_reset, fresh = self.reset(k_reset, params)
+        pick = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
+        return pick(obs_reset, obs_step), pick(fresh, stepped), r, done, info
 
 
-def data_seam_sigma2(windows: np.ndarray, seam: int) -> float:
-    """``sigma^2`` of r_smooth: the data's mean of ``D`` at frame ``seam`` of real windows
-    ``[N, 2, F, 262]`` (canonical or world: D is frame free)."""
+def data_seam_sigma2(windows: jax.Array, seam: int) -> float:
+    """The data's mean of ``D`` at frame ``seam`` of real windows ``[N, 2, F, 262]`` (canonical
+    or world: D is frame free) — the scale of a real seam, for comparison with sigma^2."""
     pos = rep.features_to_positions(jnp.asarray(windows))
     return float(jnp.mean(seam_jerk_energy(pos, seam)))
 
 
-def generate_bank(apply, net: Net, key: jax.Array, size: int, config: SpaceConfig) -> jax.Array:
+def generate_bank(net: Net, key: jax.Array, size: int, config: SpaceConfig) -> jax.Array:
     """``size`` two-person windows drawn with nothing observed (and no guidance), canonical,
     de-normalised: the first clips that ``reset`` places. -> ``[size, 2, W, 262]``."""
-    from mcia.diffusion import sampler as smp
-
     w = config.window
     zeros = jnp.zeros((2, w, rep.FEATURE_DIM), jnp.float32)
     mask = jnp.zeros((2, w, 1), jnp.float32)
-    denoise = lambda x, t, c: apply(net.params, x, t, c)  # noqa: E731
 
     @jax.jit
-    def draw(keys):
-        x0 = jax.vmap(lambda k: smp.sample(denoise, k, zeros, mask, config.sampler, net.motion_type,
+    def draw(net, keys):
+        x0 = jax.vmap(lambda k: smp.sample(net.denoise, k, zeros, mask, config.sampler, net.motion_type,
                                            schedule=net.schedule, null_motion_type=net.null_type))(keys)
         return rep.denormalize(x0, net.stats)
 
-    return draw(jax.random.split(key, size))
+    return draw(net, jax.random.split(key, size))
 
 
 def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Array, episodes: int = 32) -> float:
@@ -205,7 +266,15 @@ def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Arr
     keys = jax.random.split(k_reset, episodes)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    n = G.NUM_MATCHINGS if params.matchings_only else G.NUM_ACTIONS
-    actions = jax.random.randint(k_act, (episodes,), 0, n)
+    actions = jax.random.randint(k_act, (episodes,), 0, env.config.num_actions)
     _, _, _, _, info = step(keys, state, actions, params)
     return float(jnp.median(info["seam_jerk"]))
+
+
+def make_params(env: InteractionEnv, net: Net, bank_key: jax.Array, calibration_key: jax.Array) -> EnvParams:
+    """The environment's parameters for ``net``: the first-clip bank (``bank_size`` windows drawn
+    with ``bank_key``) and sigma^2 calibrated on random re-groupings (``calibration_key``)."""
+    bank = generate_bank(net, bank_key, env.config.bank_size, env.config.space)
+    params = EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1.0))
+    sigma2 = calibrate_smooth_sigma2(env, params, calibration_key)
+    return params.replace(smooth_sigma2=jnp.float32(sigma2))

@@ -29,6 +29,7 @@ NUM_CHARACTERS = 4  # a planning unit
 NUM_ACTIONS = 10
 NUM_MATCHINGS = 3
 MAX_GROUPS = 4
+NOVELTY_WINDOW = 3  # re-groupings a unit remembers: the novelty memory of r_div (eq. 15)
 VIRTUAL = -1
 UNUSED = -2
 

@@ -11,7 +11,6 @@ from the other units' characters through their previous clip.
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import NamedTuple
 
@@ -23,7 +22,9 @@ import numpy as np
 from mcia import representation as rep
 from mcia import sharding
 from mcia.interaction import groups as G
-from mcia.interaction.space import SpaceConfig, Targets, hips_xz, unit_clip
+from mcia.diffusion.net import Net
+from mcia.interaction.guidance import Targets, hips_xz
+from mcia.interaction.space import SpaceConfig, unit_clip
 
 
 class Scene(NamedTuple):
@@ -34,7 +35,8 @@ class Scene(NamedTuple):
     once a character has a history (0 before its first clip); units: ``[U, 4]`` slot indices of
     each planning unit (C = 4U); partner: ``[C]`` each slot's current partner slot, -1 single;
     recent: ``[U, K]`` each unit's last K re-groupings, newest first (-1 none; what a planner's
-    novelty feature reads; reset when units are re-formed).
+    novelty feature reads; reset when units are re-formed); clip: ``[]`` clips generated after
+    the first (a planner's episode progress).
     """
 
     window: jax.Array
@@ -43,12 +45,13 @@ class Scene(NamedTuple):
     units: jax.Array
     partner: jax.Array
     recent: jax.Array
+    clip: jax.Array
 
 
-NOVELTY_WINDOW = 3  # re-groupings a unit remembers (the environment's novelty window)
+PAIR_SPACING = 2.5  # metres between neighbouring pairs when a scene starts on its grid
 
 
-def fresh_recent(partner: jax.Array, units: jax.Array, window: int = NOVELTY_WINDOW) -> jax.Array:
+def fresh_recent(partner: jax.Array, units: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
     """``[U, K]`` holding only each unit's current grouping."""
     current = unit_actions(partner, units)
     return jnp.full((units.shape[0], window), -1, jnp.int32).at[:, 0].set(current)
@@ -123,15 +126,16 @@ def external_targets(window: jax.Array, real: jax.Array, units: jax.Array, confi
     return Targets(jnp.broadcast_to(track, (units.shape[0],) + track.shape), valid)
 
 
-def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, config: SpaceConfig,
-               frames: rep.CanonicalFrame | None = None, mesh=None) -> tuple[Scene, jax.Array]:
+def scene_clip(net: Net, key: jax.Array, scene: Scene, actions: jax.Array, config: SpaceConfig,
+               frames: rep.CanonicalFrame | None = None, mesh=None) -> tuple[Scene, jax.Array, jax.Array]:
     """The next clip of every unit (``vmap`` over units) under ``actions [U]``.
 
     frames: optional per-unit, per-slot canonical frames ``[U, 4]`` (placing a first clip).
     mesh: optional ``jax.sharding.Mesh`` (``mcia.sharding.make_mesh``) over which the units are
     split (the per-unit inputs and windows); a unit count that is not a multiple of its device
     count runs replicated instead (``sharding.constrain_batch``). Same result either way.
-    -> (scene with the new windows and partners, new frames ``[C, w, 262]`` world features).
+    -> (scene with the new windows and partners, new frames ``[C, w, 262]`` world features, the
+    same before seam blending).
     """
     u = scene.units.shape[0]
     chex.assert_shape(actions, (u,))
@@ -145,25 +149,29 @@ def scene_clip(apply, net, key: jax.Array, scene: Scene, actions: jax.Array, con
     per_unit = sharding.constrain_batch(per_unit if frames is None else per_unit + (frames,), mesh)
 
     def one(k, hist, real, obs, action, ext_hips, ext_valid, frame):
-        return unit_clip(apply, net, k, hist, real, action, Targets(ext_hips, ext_valid), config,
-                         frames=frame, observe=obs).windows
+        clip = unit_clip(net, k, hist, real, action, Targets(ext_hips, ext_valid), config, frames=frame, observe=obs)
+        return clip.windows, clip.raw_windows
 
     if frames is None:
-        windows = jax.vmap(lambda *a: one(*a, None))(*per_unit)
+        windows, raw = jax.vmap(lambda *a: one(*a, None))(*per_unit)
     else:
-        windows = jax.vmap(one)(*per_unit)
-    windows = sharding.constrain_batch(windows, mesh)  # [U, 4, W, 262]
-    new_window = scene.window.at[scene.units.reshape(-1)].set(windows.reshape((-1,) + windows.shape[2:]))
+        windows, raw = jax.vmap(one)(*per_unit)
+    windows, raw = sharding.constrain_batch((windows, raw), mesh)  # [U, 4, W, 262] each
+    slots = scene.units.reshape(-1)
+    new_window = scene.window.at[slots].set(windows.reshape((-1,) + windows.shape[2:]))
+    raw_window = jnp.zeros_like(scene.window).at[slots].set(raw.reshape((-1,) + raw.shape[2:]))
     # Characters not real stay unobserved; real ones now have a history.
     partner = apply_actions(scene.partner, scene.units, actions)
     # Only real characters have partners (a real one grouped with a filler dances alone).
     partner = jnp.where((scene.real > 0) & (scene.real[jnp.maximum(partner, 0)] > 0) & (partner >= 0), partner, -1)
     recent = jnp.concatenate([actions[:, None], scene.recent[:, :-1]], axis=1)
-    scene = Scene(new_window, scene.real, scene.real, scene.units, partner, recent)
-    return scene, new_window[:, config.observed:]
+    # The first clip (nobody observed yet) leaves the clip count at 0.
+    clip = scene.clip + jnp.any(scene.observed > 0).astype(jnp.int32)
+    scene = Scene(new_window, scene.real, scene.real, scene.units, partner, recent, clip)
+    return scene, new_window[:, config.observed:], raw_window[:, config.observed:]
 
 
-def placement_frames(characters: int, capacity: int, spacing: float = 2.5, facing: str = "random",
+def placement_frames(characters: int, capacity: int, spacing: float = PAIR_SPACING, facing: str = "random",
                      key: jax.Array | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where pairs start: pair p of the scene on a square grid with ``spacing`` metres.
 
@@ -190,7 +198,7 @@ def placement_frames(characters: int, capacity: int, spacing: float = 2.5, facin
 
 
 def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = None,
-                spacing: float = 2.5) -> tuple[Scene, np.ndarray]:
+                spacing: float = PAIR_SPACING) -> tuple[Scene, np.ndarray]:
     """A scene of ``characters`` real slots (of ``capacity``), nobody observed yet, paired
     (0,1), (2,3), ...; units are consecutive pairs of pairs. -> (scene, pair-grid hips [C, 2])."""
     if characters < 2:
@@ -206,7 +214,7 @@ def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = Non
     window = jnp.zeros((capacity, config.window, rep.FEATURE_DIM), jnp.float32)
     units, partner = jnp.asarray(units), jnp.asarray(partner)
     return Scene(window, jnp.asarray(real), jnp.zeros(capacity, jnp.float32), units, partner,
-                 fresh_recent(partner, units)), real
+                 fresh_recent(partner, units), jnp.int32(0)), real
 
 
 def first_clip_frames(yaw: np.ndarray, origin: np.ndarray) -> rep.CanonicalFrame:
@@ -259,7 +267,7 @@ def add_characters(scene: Scene, count: int, templates: jax.Array, yaw: np.ndarr
     units = form_units(hips, new_real)
     units, partner = jnp.asarray(units), jnp.asarray(partner)
     return Scene(window, jnp.asarray(new_real.astype(np.float32)), jnp.asarray(observed), units, partner,
-                 fresh_recent(partner, units, scene.recent.shape[1]))
+                 fresh_recent(partner, units, scene.recent.shape[1]), scene.clip)
 
 
 def random_policy(key: jax.Array, scene: Scene, matchings_only: bool = False) -> jax.Array:
@@ -279,9 +287,10 @@ class SceneClips(NamedTuple):
     positions: jax.Array  # [T, C, w, 22, 3] world joint positions of the new frames
     partner: jax.Array  # [T, C] partner table during the clip
     actions: jax.Array  # [T, U]
+    raw_positions: jax.Array  # [T, C, w, 22, 3] the same before seam blending (as the model made them)
 
 
-def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
+def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
             mesh=None) -> tuple[Scene, SceneClips]:
     """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
 
@@ -296,14 +305,14 @@ def rollout(apply, net, key: jax.Array, scene: Scene, clips: int, policy, config
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
         first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
         actions = jnp.where(first, current, chosen)
-        scene, new = scene_clip(apply, net, k_gen, scene, actions, config, mesh=mesh)
-        return scene, SceneClips(rep.features_to_positions(new), scene.partner, actions)
+        scene, new, raw = scene_clip(net, k_gen, scene, actions, config, mesh=mesh)
+        return scene, SceneClips(rep.features_to_positions(new), scene.partner, actions, rep.features_to_positions(raw))
 
     return jax.lax.scan(body, scene, jax.random.split(key, clips))
 
 
-def start_scene(apply, net, key: jax.Array, characters: int, config: SpaceConfig, capacity: int | None = None,
-                spacing: float = 2.5, facing: str = "random") -> tuple[Scene, SceneClips]:
+def start_scene(net: Net, key: jax.Array, characters: int, config: SpaceConfig, capacity: int | None = None,
+                spacing: float = PAIR_SPACING, facing: str = "random") -> tuple[Scene, SceneClips]:
     """A new scene: pairs placed on a grid, each pair's first clip generated with nothing
     observed (and the cross-group guidance on). -> (scene, the first clip). Pure in ``key``:
     ``jax.vmap`` it over keys (``characters``, ``capacity``, ``spacing``, ``facing`` static)."""
@@ -312,12 +321,7 @@ def start_scene(apply, net, key: jax.Array, characters: int, config: SpaceConfig
     yaw, origin = placement_frames(characters, scene.real.shape[0], spacing, facing, k_place)
     frames = first_clip_frames(yaw, origin)
     actions = jnp.zeros((scene.units.shape[0],), jnp.int32)
-    scene, new = _first_clip(apply, config)(net, k_gen, scene, actions, frames)
-    first = SceneClips(rep.features_to_positions(new)[None], scene.partner[None], actions[None])
+    scene, new, raw = scene_clip(net, k_gen, scene, actions, config, frames=frames)
+    first = SceneClips(rep.features_to_positions(new)[None], scene.partner[None], actions[None],
+                       rep.features_to_positions(raw)[None])
     return scene, first
-
-
-@functools.lru_cache(maxsize=16)
-def _first_clip(apply, config: SpaceConfig):
-    return jax.jit(lambda net, key, scene, actions, frames: scene_clip(apply, net, key, scene, actions, config,
-                                                                        frames=frames))

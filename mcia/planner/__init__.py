@@ -20,13 +20,14 @@ from mcia.planner.network import Planner, PlannerConfig
 DEFAULT_PLANNER_PATH = Path(__file__).resolve().parents[1] / "assets" / "planner" / "planner.msgpack"
 
 
-def scene_observations(scene: SC.Scene, episode_clips: int = 6) -> E.Observation:
-    """Each unit's observation, as the environment builds it. -> leading axis ``[U]``."""
+def scene_observations(scene: SC.Scene, episode_clips: int) -> E.Observation:
+    """Each unit's observation, as the environment builds it (episode progress from the scene's
+    clip count). -> leading axis ``[U]``."""
     actions = SC.unit_actions(scene.partner, scene.units)
     windows = scene.window[scene.units]  # [U, 4, W, 262]
 
     def one(window, action, recent):
-        state = E.EnvState(window, action, recent, jnp.int32(0), jnp.float32(0.0))
+        state = E.EnvState(window, action, recent, scene.clip, jnp.float32(0.0))
         return E.observe(state, episode_clips)
 
     return jax.vmap(one)(windows, actions, scene.recent)
@@ -48,7 +49,7 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
     likely re-grouping per unit (``greedy``) or a sample."""
     network, params, meta = load_planner(path)
     params = jax.tree_util.tree_map(jnp.asarray, params)
-    episode_clips = int(meta.get("episode_clips", 6))
+    episode_clips = int(meta.get("episode_clips", E.EnvConfig().episode_clips))
     matchings_only = bool(meta.get("matchings_only", False))
 
     def policy(key, scene):
@@ -58,3 +59,18 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
         return jnp.minimum(actions, 2) if matchings_only else actions
 
     return policy
+
+
+def policy_by_name(planner: str, matchings_only: bool = False):
+    """A scene policy ``(key, scene) -> actions [U]`` by name: ``"learned"`` (the shipped planner,
+    greedy), ``"random"`` (uniform re-groupings; ``matchings_only``: the three perfect matchings),
+    ``"keep"`` (everyone keeps their partner), or the path of a planner checkpoint."""
+    if planner == "random":
+        return lambda k, s: SC.random_policy(k, s, matchings_only)
+    if planner == "keep":
+        return SC.keep_policy
+    path = DEFAULT_PLANNER_PATH if planner == "learned" else Path(planner)
+    if not path.is_file():
+        raise ValueError(f"--planner {planner!r}: not 'learned', 'random', 'keep' or a planner checkpoint file")
+    return load_policy(path)
+

@@ -44,20 +44,17 @@ class Planner(nn.Module):
 
     @nn.compact
     def __call__(self, obs: Observation):
-        chex.assert_rank(obs.characters, 2)
+        chex.assert_rank([obs.pelvis, obs.facing, obs.velocity, obs.poses], 2)
         c = self.config
-        x = obs.characters  # [4, D]
         # Pelvis positions/velocities are metres and m/s; poses are metres: one scale is fine.
-        h = x
+        h = obs.characters  # [4, D]
         for i in range(c.layers):
             h = nn.tanh(nn.Dense(c.hidden, name=f"character_{i}")(h))  # [4, H]
         context = jnp.mean(h, axis=0)  # permutation invariant
 
         a, b = _PAIRS[:, 0], _PAIRS[:, 1]
-        pelvis = x[:, 0:2]
-        facing = x[:, 2:4]
-        dist = jnp.linalg.norm(pelvis[a] - pelvis[b], axis=-1, keepdims=True)
-        facing_dot = jnp.sum(facing[a] * facing[b], axis=-1, keepdims=True)
+        dist = jnp.linalg.norm(obs.pelvis[a] - obs.pelvis[b], axis=-1, keepdims=True)
+        facing_dot = jnp.sum(obs.facing[a] * obs.facing[b], axis=-1, keepdims=True)
         together = obs.partner[a, b][:, None]
         pair_in = jnp.concatenate([h[a] + h[b], h[a] * h[b], dist, facing_dot, together,
                                    jnp.broadcast_to(context, (6, c.hidden))], axis=-1)
@@ -79,8 +76,7 @@ def permute_observation(obs: Observation, perm: jax.Array, perm_index: int) -> O
     """The observation with the characters relabelled: new character ``perm[c]`` is old ``c``.
     ``perm_index`` is its row in ``groups.PERMUTATIONS`` (for mapping the action counts)."""
     inv = jnp.argsort(perm)
-    characters = obs.characters[inv]
-    partner = obs.partner[inv][:, inv]
     mapped = jnp.asarray(G.PERMUTED_ACTION)[perm_index]  # old action -> new action
-    recent = jnp.zeros_like(obs.recent).at[mapped].set(obs.recent)
-    return Observation(characters, partner, recent, obs.progress)
+    return obs._replace(pelvis=obs.pelvis[inv], facing=obs.facing[inv], velocity=obs.velocity[inv],
+                        poses=obs.poses[inv], partner=obs.partner[inv][:, inv],
+                        recent=jnp.zeros_like(obs.recent).at[mapped].set(obs.recent))

@@ -30,26 +30,30 @@ from mcia.planner.network import Planner, PlannerConfig
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    num_envs: int = 8
-    num_steps: int = 6  # environment steps per update and environment
-    num_updates: int = 24
-    update_epochs: int = 4
-    num_minibatches: int = 2
-    lr: float = 1e-3
-    anneal_lr: bool = True
-    gamma: float = 0.9
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    ent_coef: float = 0.01
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    hidden: int = 64
-    layers: int = 2
+    """PPO settings. The defaults are the measured ones (docs/DECISIONS.md): at lr 1e-3 and
+    entropy 0.01 the planner's entropy stayed at ln 10 and it lost to random re-grouping."""
+
+    # environments stepped in parallel (split over the devices)
+    num_envs: int = dataclasses.field(default=8, metadata={"flag": "envs", "aliases": ("num-envs",)})
+    rollout_steps: int = 6  # environment steps per update and environment
+    num_updates: int = 40  # PPO updates (each: rollout, GAE, epochs)
+    update_epochs: int = 4  # epochs over each rollout
+    num_minibatches: int = 2  # minibatches per epoch
+    lr: float = 3e-3  # Adam learning rate
+    anneal_lr: bool = True  # linear decay of the learning rate to 0 over the updates
+    gamma: float = 0.9  # discount factor
+    gae_lambda: float = 0.95  # GAE lambda
+    clip_eps: float = 0.2  # PPO clipping range of the probability ratio
+    ent_coef: float = 0.003  # entropy bonus
+    vf_coef: float = 0.5  # weight of the value loss
+    max_grad_norm: float = 0.5  # global gradient-norm clip
+    hidden: int = 64  # planner network width
+    layers: int = 2  # planner network depth
 
     def __post_init__(self):
-        if (self.num_envs * self.num_steps) % self.num_minibatches:
-            raise ValueError(f"num_envs * num_steps ({self.num_envs * self.num_steps}) must be divisible by "
-                             f"num_minibatches ({self.num_minibatches})")
+        if (self.num_envs * self.rollout_steps) % self.num_minibatches:
+            raise ValueError(f"num_envs * rollout_steps ({self.num_envs * self.rollout_steps}) must be divisible "
+                             f"by num_minibatches ({self.num_minibatches})")
 
 
 class Transition(NamedTuple):
@@ -138,7 +142,7 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     sharding.check_divisible(config.num_envs, mesh, "num_envs")
     by_env = lambda tree: sharding.constrain_batch(tree, mesh)  # noqa: E731
     network = make_network(config)
-    batch_size = config.num_envs * config.num_steps
+    batch_size = config.num_envs * config.rollout_steps
     minibatch = batch_size // config.num_minibatches
 
     def lr_schedule(count):
@@ -167,7 +171,7 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
         return RunnerState(ts, by_env(env_state), by_env(obs2), key, n), transition
 
     def update(runner: RunnerState, _=None):
-        runner, traj = jax.lax.scan(env_step, runner, None, config.num_steps)
+        runner, traj = jax.lax.scan(env_step, runner, None, config.rollout_steps)
         _, last_value = jax.vmap(lambda o: network.apply(runner.train_state.params, o))(runner.obs)
         advantages, targets = gae(traj.value, traj.reward, traj.done, last_value, config.gamma, config.gae_lambda)
 
@@ -190,12 +194,14 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
         (ts, key), losses = jax.lax.scan(epoch, (runner.train_state, runner.key), None, config.update_epochs)
         done = traj.done.astype(jnp.float32)
         finished = jnp.maximum(done.sum(), 1.0)
+        # Every entry of the environment's info, averaged over steps (``episode_*`` entries over
+        # the steps that ended an episode).
+        info = {k: (jnp.sum(v * done) / finished if k.startswith("episode_") else v.mean())
+                for k, v in traj.info.items()}
         metrics = {
             "update": runner.update + 1,
             "mean_reward": traj.reward.mean(),
-            "r_smooth": traj.info["r_smooth"].mean(),
-            "r_div": traj.info["r_div"].mean(),
-            "episode_return": jnp.sum(traj.info["episode_return"] * done) / finished,
+            **info,
             "episodes": done.sum(),
             "loss": losses[0].mean(),
             "value_loss": losses[1].mean(),
@@ -222,7 +228,7 @@ class _Train(NamedTuple):
     network: Planner
 
 
-def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_clips: int):
+def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_clips: int | None = None):
     """Mean undiscounted return of ``policy(key, obs) -> action`` over ``episodes`` episodes run
     in parallel (one vmapped, scanned program). -> returns ``[episodes]``."""
     k_reset, k_run = jax.random.split(key)
@@ -236,5 +242,6 @@ def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_cli
             jax.random.split(k_env, episodes), state, action, env_params)
         return (obs, state, total + reward), None
 
-    (_, _, total), _ = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)), jax.random.split(k_run, episode_clips))
+    clips = env.config.episode_clips if episode_clips is None else episode_clips
+    (_, _, total), _ = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)), jax.random.split(k_run, clips))
     return total

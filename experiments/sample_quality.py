@@ -26,7 +26,6 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Optional
 
@@ -37,11 +36,11 @@ import numpy as np
 from mcia import representation as rep
 from mcia import viz
 from mcia.cli import parse_config, run_main
-from mcia.data.dataset import cache_field, prepare
+from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
-from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import motion_metrics as mm
+from mcia.evaluation.held_out import held_out_windows, median_skeletons, window_metrics
 from mcia.interaction.space import SpaceConfig
 
 SPACING_M = 3.0  # samples side by side in the animation
@@ -72,36 +71,6 @@ class SampleQualityConfig:
 
 
 # ----------------------------------------------------------------------------- metrics
-
-
-@partial(jax.jit, static_argnames="start")
-def window_metrics(positions: jax.Array, references: jax.Array, start: int = 0) -> dict:
-    """Scores of windows ``[N, 2, F, 22, 3]`` on frames ``start:`` (jerk and skating also see the
-    3 and 1 frames before ``start``). references ``[K, 21]``: candidate skeletons.
-
-    Returns pooled scalars (``foot_skating`` pooled over all contacts) and per-frame hip
-    distances ``[N, F - start]``.
-    """
-    frames = positions.shape[2]
-    hip = mm.partner_hip_distance(positions[:, :, start:])  # [N, F']
-    slide, contact = mm.foot_slides(positions[:, :, max(start - 1, 0):])
-    errors = jnp.stack([mm.bone_length_error(positions[:, :, start:], r) for r in references])  # [K, N, 2]
-    jerk = mm.mean_jerk(positions[:, :, max(min(start - 3, frames - 4), 0):])  # [N, 2]
-    return {
-        "foot_skating": jnp.sum(slide * contact) / jnp.maximum(jnp.sum(contact), 1.0),
-        "foot_contact_share": jnp.mean(contact),
-        "bone_length_error_m": jnp.mean(jnp.min(errors, axis=0)),
-        "penetration_share": jnp.mean(hip < mm.PENETRATION_THRESHOLD_M),
-        "median_partner_hip_distance_m": jnp.median(hip),
-        "mean_jerk": jnp.mean(jerk),
-        "hip_distance": hip,
-    }
-
-
-def median_skeletons(positions: np.ndarray) -> np.ndarray:
-    """The two dancers' median bone lengths over held-out windows: ``[N, 2, F, 22, 3] -> [2, 21]``."""
-    lengths = np.asarray(mm.bone_lengths(jnp.asarray(positions)))  # [N, 2, F, 21]
-    return np.median(lengths.transpose(1, 0, 2, 3).reshape(2, -1, lengths.shape[-1]), axis=1)
 
 
 def goals(kind: dict, data: dict) -> dict:
@@ -151,22 +120,6 @@ def write_pictures(out: Path, kinds: dict, data_hip: np.ndarray, animated: int, 
 # ----------------------------------------------------------------------------- main
 
 
-def held_out_windows(config: SampleQualityConfig, meta: dict) -> tuple[np.ndarray, dict]:
-    """The complete held-out test windows of the model's own split (its data directory, window,
-    stride, classes, held-out pairs or sets); windows padded past a short sequence's end are left out."""
-    test_pairs = tuple(meta.get("data", {}).get("test_pairs", ()))
-    data = train_config_from_meta(meta.get("train_config", {})).data
-    data = dataclasses.replace(data, bvh_dir=config.data or data.bvh_dir, cache=config.cache, test_trials=test_pairs)
-    dataset, path, _ = prepare(data)
-    test = dataset.test
-    if dataset.test_valid is not None and len(test):
-        test = test[dataset.test_valid.min(axis=1) > 0]
-    if len(test) == 0:
-        raise ValueError(f"{data.bvh_dir}: no held-out windows (held-out pairs {list(test_pairs)} not found)")
-    return test, {"cache": str(path), "data": data.bvh_dir, "test_pairs": dataset.meta["test_pairs"],
-                  "test_windows": len(test)}
-
-
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(SampleQualityConfig, argv, description=__doc__, aliases={"steps": "ddim-steps"})
     start_time = time.time()
@@ -175,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
     meta = model.meta
     motion_name = config.motion_type or model.motion_types[0]
     motion_type = pretrained.motion_type_index(model, motion_name)
-    test, data_info = held_out_windows(config, meta)
+    test, data_info = held_out_windows(meta, config.data, config.cache)
     frames = test.shape[2]
     if config.observed_frames >= frames:
         raise ValueError(f"--observed-frames {config.observed_frames} leaves nothing to generate in {frames}-frame windows")

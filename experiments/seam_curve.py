@@ -41,15 +41,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.sample_quality import SampleQualityConfig, held_out_windows, median_skeletons, window_metrics
 from mcia import representation as rep
 from mcia import viz
 from mcia.cli import parse_config, run_main
+from mcia.data.dataset import cache_field
 from mcia.data.skeleton import PELVIS
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
+from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import motion_metrics as mm
 from mcia.evaluation import realism, seams
+from mcia.evaluation.held_out import held_out_windows, median_skeletons, window_metrics
+from mcia.interaction.space import SpaceConfig
 
 KINDS = ("both", "one")
 CSV_COLUMNS = (
@@ -68,12 +71,13 @@ class SeamCurveConfig:
     models: tuple[str, ...] = (str(pretrained.DEFAULT_MODEL_PATH),)
     ddim_steps: tuple[int, ...] = (SamplerConfig.num_steps, 8)
     windows: int = 64  # held-out windows of each kind
-    observed_frames: int = 10  # H: the prefix given (the scene's observed clip)
+    observed_frames: int = SpaceConfig.observed  # H: the prefix given (the scene's observed clip)
     seam_half: int = seams.SEAM_HALF  # jerk entries each side of the seam's centre entry
     seed: int = 0  # the same noise for every model
     out: str = "out/seam_curve"
-    bvh_dir: Optional[str] = None  # None = the directory the model was trained on (its meta)
-    data_dir: str = "data"  # dataset cache
+    # Source data; "" = the directory the model was trained on (its meta)
+    data: str = dataclasses.field(default="", metadata={"aliases": ("bvh-dir",)})
+    cache: str = cache_field()  # dataset cache directory
     motion_type: Optional[str] = None  # None = the model's first motion type
     redo: bool = False  # re-measure models already in the results
 
@@ -130,10 +134,9 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
     model = pretrained.load_model(path)
     meta = model.meta
     motion_type = pretrained.motion_type_index(model, config.motion_type or model.motion_types[0])
-    split_key = json.dumps([meta.get("train_config", {}).get(k) for k in ("bvh_dir", "window", "stride", "classes")]
-                           + [meta.get("data", {}).get("test_pairs")])
+    split_key = repr((train_config_from_meta(meta.get("train_config", {})).data, meta.get("data", {}).get("test_pairs")))
     if split_key not in cache:
-        test, info = held_out_windows(SampleQualityConfig(bvh_dir=config.bvh_dir, data_dir=config.data_dir), meta)
+        test, info = held_out_windows(meta, config.data, config.cache)
         cache[split_key] = (test, info, data_reference(test, config.observed_frames, config.seam_half))
     test, info, data = cache[split_key]
     n, h, frames = config.windows, config.observed_frames, test.shape[2]

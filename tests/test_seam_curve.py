@@ -46,7 +46,7 @@ def test_seam_curve_end_to_end(tmp_path, capsys):
     model = train_tiny(tmp_path / "run", window=16)
     out = tmp_path / "curve"
     argv = ["--models", model, "--out", str(out), "--windows", "4", "--ddim-steps", "2", "--observed-frames", "6",
-            "--seam-half", "3", "--bvh-dir", str(duets), "--data-dir", str(tmp_path / "cache")]
+            "--seam-half", "3", "--data", str(duets), "--cache", str(tmp_path / "cache")]
     seam_curve.main(argv)
     rows = json.loads((out / "seam_curve.json").read_text())["rows"]
     assert [(r["kind"], r["ddim_steps"], r["step"]) for r in rows] == [("both", 2, 2), ("one", 2, 2)]

@@ -13,7 +13,11 @@ the lead and the follow have different sizes and the model may draw either as pe
 penetration share (partner hip distance < 0.2 m), partner hip distance (median, histogram),
 mean jerk (FlowMDM's). Inpainted windows are scored on their generated frames (with the frames
 before them that jerk and skating need at the seam); unconditional windows and data windows on
-every frame.
+every frame. The seam of the inpainted windows (no blending): median pelvis and whole-body jump
+from the last observed to the first generated frame and the raw seam jerk peak
+(``seam_jump_m``, ``seam_jump_body_m``, ``seam_jerk_peak``; the data's at the same frame as
+``data_seam_*``). ``goals``: each goal of :class:`GoalTargets` with its value, target and
+whether it is met, and ``all``.
 
 Writes to ``out``: ``quality.json``, ``hip_distance.png``, ``samples_unconditional.gif``,
 ``samples_inpainted.gif`` (a few samples side by side, 3 m apart), ``keyframes_*.png``.
@@ -40,10 +44,23 @@ from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
 from mcia.evaluation import motion_metrics as mm
+from mcia.evaluation import seams
 from mcia.evaluation.held_out import held_out_windows, median_skeletons, window_metrics
 from mcia.interaction.space import SpaceConfig
 
 SPACING_M = 3.0  # samples side by side in the animation
+
+
+@dataclass(frozen=True)
+class GoalTargets:
+    """What the model must reach on held-out data (no seam blending; measured at --ddim-steps)."""
+
+    seam_jump_m: float = 0.05  # median pelvis seam jump of the inpainted samples (m)
+    fighting_seam_jump_m: float = 0.08  # the same for a model of the fighting motion type
+    seam_jerk_peak_x_data_jerk: float = 2.0  # raw seam jerk peak at most this times the data's mean jerk
+    partner_distance_tolerance: float = 0.15  # median partner hip distance within this share of the data's
+    penetration_share: float = 0.01  # at most this share of frames with partner hips closer than 0.2 m
+    foot_skating_x_data: float = 1.0  # foot skating at most this times the data's
 
 
 @dataclass(frozen=True)
@@ -61,6 +78,7 @@ class SampleQualityConfig:
     observed_frames: int = SpaceConfig.observed  # H: frames given to the inpainted samples
     motion_type: Optional[str] = None  # None = the model's first motion type
     animated: int = 4  # samples in each animation
+    targets: GoalTargets = GoalTargets()
 
     def __post_init__(self):
         for name in ("samples", "observed_frames"):
@@ -73,16 +91,43 @@ class SampleQualityConfig:
 # ----------------------------------------------------------------------------- metrics
 
 
-def goals(kind: dict, data: dict) -> dict:
-    """Issue 3's sample goals for one kind of samples."""
-    return {
-        "median_hip_distance_within_25pct": bool(
-            abs(kind["median_partner_hip_distance_m"] - data["median_partner_hip_distance_m"])
-            <= 0.25 * data["median_partner_hip_distance_m"]
-        ),
-        "penetration_at_most_2x_data": bool(kind["penetration_share"] <= 2.0 * data["penetration_share"]),
-        "foot_skating_at_most_2x_data": bool(kind["foot_skating"] <= 2.0 * data["foot_skating"]),
-    }
+SEAM_KEYS = ("seam_jump_m", "seam_jump_body_m", "seam_jerk_peak")
+
+
+def seam_scalars(positions: np.ndarray, seam: int, half: int) -> dict:
+    """Median pelvis and body seam jump (m) and raw seam jerk peak of windows ``[N, 2, F, 22, 3]``
+    whose frames ``seam:`` follow a given prefix (:mod:`mcia.evaluation.seams`)."""
+    summary = seams.summarize(seams.seam_scores(jnp.asarray(positions), seam, half))
+    return {k: round(summary[k], 6) for k in SEAM_KEYS}
+
+
+def goal(value: float, target, met: bool) -> dict:
+    """One goal as the JSON reports it: the measured value, the target (a bound or an interval), met."""
+    rounded = [round(float(t), 6) for t in target] if isinstance(target, (tuple, list)) else round(float(target), 6)
+    return {"value": round(float(value), 6), "target": rounded, "met": bool(met)}
+
+
+def goals(kinds: dict, data: dict, targets: GoalTargets, motion_name: str) -> dict:
+    """The continuation goals: per kind (``unconditional``, ``inpainted``: scalar dicts) partner
+    distance, penetration and foot skating against the data's (``data``: the data's scalars with
+    its seam numbers); for the inpainted kind the seam jump and raw seam jerk peak."""
+    d = data["median_partner_hip_distance_m"]
+    band = (d * (1 - targets.partner_distance_tolerance), d * (1 + targets.partner_distance_tolerance))
+    out = {}
+    for name, k in kinds.items():
+        hip = k["median_partner_hip_distance_m"]
+        out[f"{name}_median_partner_hip_distance_m"] = goal(hip, band, band[0] <= hip <= band[1])
+        out[f"{name}_penetration_share"] = goal(k["penetration_share"], targets.penetration_share,
+                                                k["penetration_share"] <= targets.penetration_share)
+        skating = targets.foot_skating_x_data * data["foot_skating"]
+        out[f"{name}_foot_skating"] = goal(k["foot_skating"], skating, k["foot_skating"] <= skating)
+    inpainted = kinds["inpainted"]
+    jump = targets.fighting_seam_jump_m if motion_name == "fighting" else targets.seam_jump_m
+    out["inpainted_seam_jump_m"] = goal(inpainted["seam_jump_m"], jump, inpainted["seam_jump_m"] <= jump)
+    jerk = targets.seam_jerk_peak_x_data_jerk * data["mean_jerk"]
+    out["inpainted_seam_jerk_peak"] = goal(inpainted["seam_jerk_peak"], jerk, inpainted["seam_jerk_peak"] <= jerk)
+    out["all"] = all(g["met"] for g in out.values())
+    return out
 
 
 # ----------------------------------------------------------------------------- pictures
@@ -175,20 +220,22 @@ def main(argv: list[str] | None = None) -> dict:
     scalar_keys = ("median_partner_hip_distance_m", "penetration_share", "foot_skating", "bone_length_error_m",
                    "mean_jerk", "foot_contact_share")
     scalars = lambda m: {k: round(float(m[k]), 6) for k in scalar_keys}  # noqa: E731
-    data_s = scalars(data)
+    # The seam: last observed -> first generated frame of the inpainted samples, the data at the same frame.
+    half = seams.fitting_half(frames, h)
+    data_s = scalars(data) | seam_scalars(data_positions, h, half)
+    inpainted_s = scalars(kinds["inpainted"]) | seam_scalars(kinds["inpainted"]["positions"], h, half)
     result = {**scalars(kinds["unconditional"])}
-    result |= {f"inpainted_{k}": v for k, v in scalars(kinds["inpainted"]).items()}
+    result |= {f"inpainted_{k}": v for k, v in inpainted_s.items() if k not in SEAM_KEYS}
+    result |= {k: inpainted_s[k] for k in SEAM_KEYS}  # the seam exists only where a prefix was given
     result |= {f"data_{k}": v for k, v in data_s.items()}
-    per_kind_goals = {name: goals(scalars(k), data_s) for name, k in kinds.items()}
-    result["goals"] = {
-        **{f"{name}_{g}": v for name, gs in per_kind_goals.items() for g, v in gs.items()},
-        "all": all(v for gs in per_kind_goals.values() for v in gs.values()),
-    }
+    result["goals"] = goals({"unconditional": scalars(kinds["unconditional"]), "inpainted": inpainted_s}, data_s,
+                            config.targets, motion_name)
     result |= {
         "foot_skating_unit": "m/frame (30 fps)",
         "samples": n,
         "observed_frames": h,
         "frames": frames,
+        "seam_jerk_half_window": half,
         "ddim_steps": sampler.num_steps,
         "cfg_scale": sampler.cfg_scale,
         "model_step": meta.get("step"),

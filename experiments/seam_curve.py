@@ -35,7 +35,6 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -78,7 +77,7 @@ class SeamCurveConfig:
     # Source data; "" = the directory the model was trained on (its meta)
     data: str = dataclasses.field(default="", metadata={"aliases": ("bvh-dir",)})
     cache: str = cache_field()  # dataset cache directory
-    motion_type: Optional[str] = None  # None = the model's first motion type
+    motion_type: str | None = None  # None = the model's first motion type
     redo: bool = False  # re-measure models already in the results
 
     def __post_init__(self):

@@ -151,7 +151,17 @@ def test_sample_quality_end_to_end(tmp_path):
                 "data_penetration_share", "foot_skating", "data_foot_skating", "bone_length_error_m",
                 "mean_jerk", "data_mean_jerk", "inpainted_foot_skating", "inpainted_mean_jerk", "seconds"):
         assert np.isfinite(result[key]), key
-    assert set(result["goals"]) >= {"unconditional_median_hip_distance_within_25pct", "all"}
+    for key in ("seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "data_seam_jump_m", "data_seam_jerk_peak"):
+        assert np.isfinite(result[key]), key
+    # Real dancers continue themselves (a pelvis step of a few cm); an untrained model does not.
+    assert 0.002 < result["data_seam_jump_m"] < 0.05 and result["seam_jump_m"] > 3 * result["data_seam_jump_m"]
+    goals = result["goals"]
+    assert set(goals) >= {"inpainted_seam_jump_m", "inpainted_seam_jerk_peak", "unconditional_penetration_share",
+                          "inpainted_median_partner_hip_distance_m", "unconditional_foot_skating", "all"}
+    assert goals["inpainted_seam_jump_m"] == {"value": result["seam_jump_m"], "target": 0.05, "met": False}
+    low, high = goals["unconditional_median_partner_hip_distance_m"]["target"]
+    assert low == pytest.approx(0.85 * result["data_median_partner_hip_distance_m"], abs=1e-5) and high > low
+    assert goals["all"] is False
     # Held-out data: two real dancers at salsa distance, on their own median skeletons.
     assert 0.3 < result["data_median_partner_hip_distance_m"] < 1.5
     assert result["data_bone_length_error_m"] < 0.01

@@ -35,8 +35,9 @@ def test_bad_settings_are_clear_errors():
 
 @pytest.mark.skipif(not DUETS.is_dir(), reason="../shared/data/cmu_duets not present")
 def test_seam_curve_end_to_end(tmp_path, capsys):
-    from experiments import seam_curve
     from test_pretrained import train_tiny
+
+    from experiments import seam_curve
 
     duets = tmp_path / "duets"
     duets.mkdir()

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_sample_quality import standing
 
 from mcia.evaluation import seams
-from test_sample_quality import standing
 
 FRAMES, SEAM = 24, 10
 

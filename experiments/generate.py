@@ -3,8 +3,11 @@
     python -m experiments.generate --characters N --clips T --seed S [--planner learned|random|keep|PATH] --out DIR
 
 Writes ``scene.npz`` (world joint positions ``[N, frames, 22, 3]`` of the real characters and
-the partner table of every clip), one BVH per character, an animation with each current pair in
-its own colour, a key-frame figure of a transition, and prints, last, one JSON line with
+the partner table of every clip), ``scene.glb`` (the whole scene for Blender: an armature per
+character with the model's rotations, 30 fps), ``scene.html`` (a self-contained viewer; open it
+in a browser), ``partners.json`` (per clip: frames and who dances with whom), one BVH per
+character, an animation (``--video gif|mp4|none``) with each current pair in its own colour, a
+key-frame figure of a transition, and prints, last, one JSON line with
 ``characters``, ``frames``, ``hip_distance_m``, ``non_partner_close_share``, ``transitions``
 (pairs formed that did not dance together in the clip before) and ``seconds``.
 """
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Literal
@@ -20,10 +24,13 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
-from mcia import viz
+from mcia import representation as rep
+from mcia import viewer, viz
 from mcia.cli import parse_config, run_main
-from mcia.data.export import write_smpl_bvh
+from mcia.data import gltf
+from mcia.data.export import write_partners_json, write_smpl_bvh
 from mcia.data.skeleton import FPS
 from mcia.diffusion import pretrained
 from mcia.evaluation import scene_metrics as sm
@@ -44,7 +51,7 @@ class GenerateConfig:
     spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
     facing: Literal["random", "centre", "same"] = "random"  # how the pairs face at the start
     space: SpaceConfig = SpaceConfig()
-    video: Literal["gif", "mp4"] = "gif"  # animation format
+    video: Literal["gif", "mp4", "none"] = "gif"  # animation format (none: no animation)
     bvh: bool = True  # one BVH file per character
 
     def __post_init__(self):
@@ -54,23 +61,49 @@ class GenerateConfig:
             raise ValueError(f"--clips must be at least 1, got {self.clips}")
 
 
+def check_outputs(config: GenerateConfig) -> None:
+    """What the output step needs, checked before any work: a directory for ``--out``, ffmpeg for mp4."""
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {config.out}: exists and is not a directory")
+    if config.video == "mp4":
+        from matplotlib import animation
+
+        if not animation.writers.is_available("ffmpeg"):
+            raise ValueError("--video mp4 needs ffmpeg on PATH; use --video gif or --video none")
+
+
+def model_rotations(model) -> bool:
+    """Whether the model was trained on real rotations (SBU has none: its rotation outputs mean nothing)."""
+    return model.meta.get("data", {}).get("valid_features", rep.FEATURE_DIM) >= rep.FEATURE_DIM
+
+
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(GenerateConfig, argv, description=__doc__)
+    check_outputs(config)
     policy = policy_by_name(config.planner, config.matchings_only)
-    net = pretrained.load_model(config.model).net()
+    model = pretrained.load_model(config.model)
+    net = model.net()
     space = config.space
     t0 = time.time()
     key = jax.random.PRNGKey(config.seed)
     k_start, k_roll = jax.random.split(key)
     start = jax.jit(SC.start_scene, static_argnums=(2, 3), static_argnames=("spacing", "facing"))
+    bar = tqdm(total=config.clips, unit="clip", desc="generate", file=sys.stderr)
     scene, first = start(net, k_start, config.characters, space, spacing=config.spacing, facing=config.facing)
+    jax.block_until_ready(first)
+    bar.update(1)
     clips = [first]
     if config.clips > 1:
-        roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space))
+        roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space,
+                                                  progress=lambda i: bar.update(1)))
         scene, rest = roll(net, k_roll, scene)
+        jax.block_until_ready(rest)
         clips.append(rest)
+    bar.close()
     positions = np.concatenate([np.asarray(c.positions) for c in clips])  # [T, C, w, 22, 3]
     partner = np.concatenate([np.asarray(c.partner) for c in clips])  # [T, C]
+    rotations = np.concatenate([np.asarray(c.rotations) for c in clips])  # [T, C, w, 21, 6]
     seconds = time.time() - t0
     real = np.asarray(scene.real) > 0
     n = config.characters
@@ -92,11 +125,21 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "scene.npz", positions=world.astype(np.float32), partner=partner.astype(np.int32),
              fps=FPS, frames_per_clip=frames_per_clip)
+    joint_rotations = None
+    if model_rotations(model):
+        six = np.moveaxis(rotations, 1, 0).reshape(rotations.shape[1], -1, 21, 6)[real]  # [N, frames, 21, 6]
+        joint_rotations = gltf.rotations_from_6d(six)
+    gltf.write_scene_glb(out / "scene.glb", world, joint_rotations, partners=partner, frames_per_clip=frames_per_clip,
+                         fps=FPS)
+    viewer.write_scene_html(out / "scene.html", world, partner, frames_per_clip, fps=FPS,
+                            title=f"mcia scene: {n} characters, seed {config.seed}")
+    write_partners_json(out / "partners.json", partner, frames_per_clip, fps=FPS)
     if config.bvh:
         for i in range(n):
             write_smpl_bvh(out / f"character_{i:03d}.bvh", world[i], fps=FPS)
     groups = viz.partner_groups(partner, frames_per_clip)
-    viz.animate(world, out / f"scene.{config.video}", fps=FPS, groups=groups, stride=2 if n > 16 else 1)
+    if config.video != "none":
+        viz.animate(world, out / f"scene.{config.video}", fps=FPS, groups=groups, stride=2 if n > 16 else 1)
     changed = np.nonzero((partner[1:] != partner[:-1]).any(axis=1))[0]
     seam = (int(changed[0]) + 1) * frames_per_clip if len(changed) else frames_per_clip // 2
     key_frames = [max(0, seam - 20), max(0, seam - 10), seam, min(world.shape[1] - 1, seam + 10),

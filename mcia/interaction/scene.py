@@ -288,27 +288,40 @@ class SceneClips(NamedTuple):
     partner: jax.Array  # [T, C] partner table during the clip
     actions: jax.Array  # [T, U]
     raw_positions: jax.Array  # [T, C, w, 22, 3] the same before seam blending (as the model made them)
+    rotations: jax.Array | None = None  # [T, C, w, 21, 6] the model's 6D local rotations of joints 1..21
+
+
+def clip_rotations(features: jax.Array) -> jax.Array:
+    """``[..., 262]`` features -> the 6D local rotations of joints 1..21, ``[..., 21, 6]``."""
+    return features[..., rep.ROTATIONS].reshape(features.shape[:-1] + (21, 6))
 
 
 def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
-            mesh=None) -> tuple[Scene, SceneClips]:
+            mesh=None, progress=None) -> tuple[Scene, SceneClips]:
     """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
 
     policy: pure ``(key, scene) -> actions [U]``. A unit holding a character in its first clip
     keeps its grouping (newcomers dance their first clip with the partner they came with).
     mesh: optional device mesh over which each clip's units are split (see :func:`scene_clip`).
+    progress: optional host function called with each finished clip's index (a progress bar).
     """
 
     def body(scene, k):
+        if progress is not None:
+            k, index = k
         k_pol, k_gen = jax.random.split(k)
         current = unit_actions(scene.partner, scene.units)
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
         first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
         actions = jnp.where(first, current, chosen)
         scene, new, raw = scene_clip(net, k_gen, scene, actions, config, mesh=mesh)
-        return scene, SceneClips(rep.features_to_positions(new), scene.partner, actions, rep.features_to_positions(raw))
+        if progress is not None:
+            jax.debug.callback(progress, index, ordered=True)
+        return scene, SceneClips(rep.features_to_positions(new), scene.partner, actions, rep.features_to_positions(raw),
+                                 clip_rotations(new))
 
-    return jax.lax.scan(body, scene, jax.random.split(key, clips))
+    keys = jax.random.split(key, clips)
+    return jax.lax.scan(body, scene, keys if progress is None else (keys, jnp.arange(clips)))
 
 
 def start_scene(net: Net, key: jax.Array, characters: int, config: SpaceConfig, capacity: int | None = None,
@@ -323,5 +336,5 @@ def start_scene(net: Net, key: jax.Array, characters: int, config: SpaceConfig, 
     actions = jnp.zeros((scene.units.shape[0],), jnp.int32)
     scene, new, raw = scene_clip(net, k_gen, scene, actions, config, frames=frames)
     first = SceneClips(rep.features_to_positions(new)[None], scene.partner[None], actions[None],
-                       rep.features_to_positions(raw)[None])
+                       rep.features_to_positions(raw)[None], clip_rotations(new)[None])
     return scene, first

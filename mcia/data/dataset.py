@@ -1,7 +1,8 @@
 """The windowed two-person dataset: canonical feature windows, split by trial, cached on disk.
 
-Two source layouts are read: a directory of BVH partner pairs (CMU duets, :mod:`mcia.data.cmu`)
-and the SBU Kinect layout ``<set>/<class>/<take>/skeleton_pos.txt`` (:mod:`mcia.data.sbu`;
+Three source layouts are read: a directory of BVH partner pairs (CMU duets, :mod:`mcia.data.cmu`),
+InterHuman's ``motions_processed/person{1,2}/*.npy`` (:mod:`mcia.data.interhuman`; its
+``test.txt`` names the held-out clips, ``ignore_list.txt`` the skipped ones) and the SBU Kinect layout ``<set>/<class>/<take>/skeleton_pos.txt`` (:mod:`mcia.data.sbu`;
 research use only, cite Yun et al. 2012), told apart by what the directory holds. SBU sequences
 are short, so a sequence shorter than a window (but at least ``min_frames`` long) gives one
 window padded with its last frame, and the padded frames are marked invalid; SBU's rotations are
@@ -29,7 +30,7 @@ import jax
 import numpy as np
 
 from mcia import representation as rep
-from mcia.data import cmu, sbu
+from mcia.data import cmu, interhuman, sbu
 from mcia.data.skeleton import FPS, PELVIS
 
 # Bump when the meaning of cached arrays changes.
@@ -70,6 +71,8 @@ class DatasetConfig:
     def resolved_test_trials(self) -> tuple[str, ...]:
         if self.test_trials:
             return tuple(self.test_trials)
+        if interhuman.is_interhuman_layout(self.bvh_dir):
+            return interhuman.test_names(self.bvh_dir)
         return sbu.DEFAULT_TEST_SETS if sbu.is_sbu_layout(self.bvh_dir) else DEFAULT_TEST_TRIALS
 
 
@@ -207,7 +210,7 @@ def build_dataset(
     )
     contacts = train_x[..., rep.CONTACTS].transpose(0, 2, 1, 3)[train_v > 0]
     meta = {
-        "source": "sbu_kinect" if sbu_layout else "bvh_pairs",
+        "source": "sbu_kinect" if sbu_layout else "interhuman" if motions[0].files[0].endswith(".npy") else "bvh_pairs",
         "pairs": len(motions),
         "train_pairs": sorted(set(t for t in trials if t not in test_set)),
         "test_pairs": sorted(set(t for t in trials if t in test_set)),
@@ -284,6 +287,13 @@ def _sources(config: DatasetConfig) -> tuple[str, list[Path], object]:
     if sbu.is_sbu_layout(config.bvh_dir):
         files = [p for *_, p in sbu.find_sequences(config.bvh_dir)]
         return "sbu", files, lambda: sbu.load_sbu(config.bvh_dir, config.classes)
+    if interhuman.is_interhuman_layout(config.bvh_dir):
+        names = interhuman.clip_names(config.bvh_dir)
+        if not names:
+            raise ValueError(f"{config.bvh_dir}/motions_processed/person1: no .npy motion files")
+        base = Path(config.bvh_dir) / "motions_processed"
+        files = [p for n in names for p in (base / "person1" / f"{n}.npy", base / "person2" / f"{n}.npy") if p.is_file()]
+        return "interhuman", files, lambda: interhuman.load_interhuman(config.bvh_dir, names)
     pairs = cmu.find_pairs(config.bvh_dir)
     if not pairs:
         raise ValueError(f"{config.bvh_dir}: no usable BVH pair found")

@@ -127,3 +127,26 @@ def load_interhuman(
             )
         )
     return pairs
+
+
+def is_interhuman_layout(root: str | os.PathLike) -> bool:
+    """Whether ``root`` holds InterHuman's ``motions_processed/person1`` folder."""
+    return (Path(root) / "motions_processed" / "person1").is_dir()
+
+
+def _name_list(path: Path) -> list[str]:
+    """Clip names of one of InterHuman's lists (``test.txt``, ``ignore_list.txt``): one a line."""
+    if not path.is_file():
+        return []
+    return [Path(line.strip()).stem for line in path.read_text().splitlines() if line.strip()]
+
+
+def clip_names(root: str | os.PathLike) -> list[str]:
+    """The clips to load: every ``person1/*.npy``, sorted, less those in ``<root>/ignore_list.txt``."""
+    ignored = set(_name_list(Path(root) / "ignore_list.txt"))
+    return sorted(p.stem for p in (Path(root) / "motions_processed" / "person1").glob("*.npy") if p.stem not in ignored)
+
+
+def test_names(root: str | os.PathLike) -> tuple[str, ...]:
+    """InterHuman's own held-out clips, ``<root>/test.txt`` (empty when it is absent)."""
+    return tuple(_name_list(Path(root) / "test.txt"))

@@ -127,3 +127,11 @@ def test_command_fetches_real_files_from_the_mirror(mirror, tmp_path, monkeypatc
         fetch_data.main(["--datasets", "cmu_interactions", "--dest", str(dest)])
     assert stop.value.code == 1
     assert "19_01.bvh: SHA-256 mismatch" in capsys.readouterr().err
+
+
+def test_commands_default_to_the_data_folder(monkeypatch):
+    from mcia.data.dataset import DatasetConfig
+
+    monkeypatch.delenv(F.DATA_ENV, raising=False)
+    assert DatasetConfig().bvh_dir == str(F.data_dir() / "cmu_duets")
+    assert Path(DatasetConfig().bvh_dir).is_absolute()

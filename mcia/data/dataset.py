@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from mcia import representation as rep
-from mcia.data import cmu, interhuman, sbu
+from mcia.data import cmu, fetch, interhuman, sbu
 from mcia.data.skeleton import FPS, PELVIS
 
 # Bump when the meaning of cached arrays changes.
@@ -43,8 +43,9 @@ DEFAULT_TEST_TRIALS = ("05", "12")
 
 def source_field():
     """The source-data setting (``--data``, formerly ``--bvh-dir``), shared by every config that reads
-    the raw data."""
-    return dataclasses.field(default=str(cmu.DEFAULT_DUET_DIR), metadata={"flag": "data", "aliases": ("bvh-dir",)})
+    the raw data. Default: the salsa duets in the data folder (``MCIA_DATA``, else ``../shared/data``
+    beside the checkout, else the user's data home; see :mod:`mcia.data.fetch`), never the working directory."""
+    return dataclasses.field(default=str(fetch.data_dir() / "cmu_duets"), metadata={"flag": "data", "aliases": ("bvh-dir",)})
 
 
 def cache_field():

@@ -10,7 +10,7 @@ import pytest
 
 from mcia import checkpoint
 from mcia import representation as rep
-from mcia.diffusion.train import TrainState, init_state, train, train_config_from_meta
+from mcia.diffusion.train import init_state, train, train_config_from_meta
 from mcia.diffusion.denoiser import InteractionDenoiser
 
 

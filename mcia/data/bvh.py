@@ -145,6 +145,27 @@ class _Tokens:
         return value
 
 
+def _parse_channels(tokens: _Tokens, name: str) -> tuple[str, ...]:
+    """A joint's ``CHANNELS n c1 .. cn`` line when one is next (else no channels)."""
+    tok, _ = tokens.peek()
+    if tok != "CHANNELS":
+        return ()
+    tokens.next()
+    count_tok, count_line = tokens.next()
+    if not count_tok.isdigit():
+        raise tokens.error(count_line, f"CHANNELS count '{count_tok}' is not an integer")
+    chans = []
+    for _ in range(int(count_tok)):
+        ctok, cline = tokens.next()
+        canonical = _CHANNEL_BY_LOWER.get(ctok.lower())
+        if canonical is None:
+            raise tokens.error(cline, f"unknown channel '{ctok}' of joint '{name}'")
+        chans.append(canonical)
+    if len(set(chans)) != len(chans):
+        raise tokens.error(count_line, f"repeated channel in joint '{name}': {chans}")
+    return tuple(chans)
+
+
 def _parse_hierarchy(tokens: _Tokens) -> BvhSkeleton:
     names: list[str] = []
     parents: list[int] = []
@@ -163,24 +184,7 @@ def _parse_hierarchy(tokens: _Tokens) -> BvhSkeleton:
         names.append(name)
         parents.append(parent)
         offsets.append(offset())
-        joint_channels: tuple[str, ...] = ()
-        tok, line = tokens.peek()
-        if tok == "CHANNELS":
-            tokens.next()
-            count_tok, count_line = tokens.next()
-            if not count_tok.isdigit():
-                raise tokens.error(count_line, f"CHANNELS count '{count_tok}' is not an integer")
-            chans = []
-            for _ in range(int(count_tok)):
-                ctok, cline = tokens.next()
-                canonical = _CHANNEL_BY_LOWER.get(ctok.lower())
-                if canonical is None:
-                    raise tokens.error(cline, f"unknown channel '{ctok}' of joint '{name}'")
-                chans.append(canonical)
-            if len(set(chans)) != len(chans):
-                raise tokens.error(count_line, f"repeated channel in joint '{name}': {chans}")
-            joint_channels = tuple(chans)
-        channels.append(joint_channels)
+        channels.append(_parse_channels(tokens, name))
         while True:
             tok, line = tokens.next()
             if tok == "}":
@@ -225,15 +229,14 @@ def _header_value(line: str, key: str, source: str, number: int) -> str:
     return stripped[len(key):].strip()
 
 
-def _parse_motion(lines: list[str], first: int, num_channels: int, source: str) -> tuple[np.ndarray, float]:
-    """Parse ``Frames:``, ``Frame Time:`` and the rows; ``lines[first]`` follows ``MOTION``."""
-    end_line = len(lines)
-    # Skip blank lines between the header entries.
+def _parse_motion_header(lines: list[str], first: int, source: str) -> tuple[int, float, int]:
+    """``Frames:`` and ``Frame Time:`` (blank lines between them skipped) from ``lines[first]``
+    on. -> (frame count, frame time, index of the line after the header)."""
     header: list[tuple[str, int]] = []
     i = first
     while len(header) < 2:
         if i >= len(lines):
-            raise ValueError(f"{source}:{end_line}: file ends inside the MOTION header")
+            raise ValueError(f"{source}:{len(lines)}: file ends inside the MOTION header")
         if lines[i].strip():
             header.append((lines[i], i + 1))
         i += 1
@@ -252,7 +255,13 @@ def _parse_motion(lines: list[str], first: int, num_channels: int, source: str) 
         raise ValueError(f"{source}:{time_no}: frame time '{time_text}' is not a number") from None
     if not (math.isfinite(frame_time) and frame_time > 0):
         raise ValueError(f"{source}:{time_no}: frame time must be positive and finite, got {time_text}")
+    return num_frames, frame_time, i
 
+
+def _parse_motion(lines: list[str], first: int, num_channels: int, source: str) -> tuple[np.ndarray, float]:
+    """Parse ``Frames:``, ``Frame Time:`` and the rows; ``lines[first]`` follows ``MOTION``."""
+    end_line = len(lines)
+    num_frames, frame_time, i = _parse_motion_header(lines, first, source)
     row_tokens: list[list[str]] = []
     row_lines: list[int] = []
     for j in range(i, len(lines)):

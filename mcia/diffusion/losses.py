@@ -66,14 +66,8 @@ def _masked_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
-def diffusion_loss(
-    pred: jax.Array,
-    target: jax.Array,
-    t: jax.Array,
-    stats: rep.NormStats,
-    weights: LossWeights = LossWeights(),
-    feature_mask: jax.Array | None = None,
-) -> LossTerms:
+def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.NormStats,
+                   weights: LossWeights = LossWeights(), feature_mask: jax.Array | None = None) -> LossTerms:
     """InterGen's loss on a batch.
 
     Args:
@@ -121,12 +115,6 @@ def diffusion_loss(
     face_w = jnp.broadcast_to((geom[:, None] * both_valid)[..., None], (pred.shape[0], pred.shape[2], 2))
     facing = _masked_mean((relative_facing(pos_p) - relative_facing(pos_t)) ** 2, face_w)
 
-    total = (
-        weights.mse * mse
-        + weights.velocity * velocity
-        + weights.bone_length * bone
-        + weights.foot_skating * foot
-        + weights.distance_map * dmap
-        + weights.relative_facing * facing
-    )
+    total = (weights.mse * mse + weights.velocity * velocity + weights.bone_length * bone
+             + weights.foot_skating * foot + weights.distance_map * dmap + weights.relative_facing * facing)
     return LossTerms(total, mse, velocity, bone, foot, dmap, facing)

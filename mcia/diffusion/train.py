@@ -272,54 +272,17 @@ def _finite(tree) -> bool:
     return bool(all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)))
 
 
-def train(
-    config: TrainConfig,
-    train_data: np.ndarray,
-    val_data: np.ndarray,
-    stats: rep.NormStats,
-    motion_types: tuple[str, ...] = ("salsa",),
-    extra_meta: dict | None = None,
-    progress: bool = True,
-    weights: LossWeights = LossWeights(),
-    train_valid: np.ndarray | None = None,
-    val_valid: np.ndarray | None = None,
-    feature_valid: np.ndarray | None = None,
-) -> dict:
-    """Train (or resume) in ``config.out``; returns the final record.
+class _Data(NamedTuple):
+    """The training and validation arrays on the device (validity masks None = all real)."""
 
-    ``train_valid [N, F]`` / ``val_valid [M, F]`` (frames) and ``feature_valid [262]`` are the
-    dataset's validity masks (``MotionDataset``); None means everything is real data.
+    train: jax.Array  # [N, 2, F, 262] un-normalised
+    train_valid: jax.Array | None  # [N, F]
+    feature_valid: jax.Array | None  # [262]
+    val: jax.Array | None  # [V, 2, F, 262], up to val_windows spread over the held-out set
+    val_valid: jax.Array | None  # [V, F]
 
-    Files in ``config.out``: ``checkpoint.msgpack`` (last good state), ``log.csv``,
-    ``loss.png``, ``model.msgpack`` (EMA parameters + stats + config, what sampling loads).
-    """
-    from tqdm import tqdm
 
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    if config.motion_type not in motion_types:
-        raise ValueError(f"motion type {config.motion_type!r} not in {motion_types}")
-    model_config = config.denoiser_config(len(motion_types))
-    model = InteractionDenoiser(model_config)
-    schedule = cosine_schedule(config.diffusion_steps)
-    motion_index = motion_types.index(config.motion_type)
-    null_index = len(motion_types)
-    stats = rep.NormStats(jnp.asarray(stats.mean, jnp.float32), jnp.asarray(stats.std, jnp.float32))
-
-    state = init_state(config, model, jax.random.PRNGKey(config.seed))
-    ckpt_path = out / "checkpoint.msgpack"
-    if config.init_from and not ckpt_path.exists():
-        state = _init_from(state, config.init_from, model_config)
-    log_path = out / "log.csv"
-    rows: list[dict] = []
-    if ckpt_path.exists():
-        state, meta = checkpoint.load(ckpt_path, state)
-        if meta.get("model") != dataclasses.asdict(model_config):
-            raise ValueError(f"{ckpt_path}: checkpoint is of another model config {meta.get('model')}")
-        rows = _read_log(log_path, int(state.step))
-        print(f"resuming from {ckpt_path} at step {int(state.step)}")
-    step_fn = make_train_step(config, model, schedule, stats, weights, motion_index, null_index)
-    eval_fn = make_eval_loss(config, model, schedule, stats, weights, motion_index)
+def _device_data(config: TrainConfig, train_data, val_data, train_valid, val_valid, feature_valid) -> _Data:
     data = jnp.asarray(train_data, jnp.float32)
     data_valid = None if train_valid is None else jnp.asarray(train_valid, jnp.float32)
     fe_valid = None if feature_valid is None else jnp.asarray(feature_valid, jnp.float32)
@@ -331,70 +294,125 @@ def train(
         sel = np.linspace(0, len(val_data) - 1, min(config.val_windows, len(val_data))).astype(int)
         val = jnp.asarray(val_data[sel], jnp.float32)
         val_v = None if val_valid is None else jnp.asarray(np.asarray(val_valid)[sel], jnp.float32)
-    val_key = jax.random.PRNGKey(12345)
+    return _Data(data, data_valid, fe_valid, val, val_v)
 
-    def meta_for(step: int) -> dict:
-        return {
-            "step": step,
-            "model": dataclasses.asdict(model_config),
-            "train_config": dataclasses.asdict(config),
-            "motion_types": list(motion_types),
-            **(extra_meta or {}),
-        }
 
-    def save_model(step: int, last_row: dict | None):
-        tree = {"params": state.ema_params, "stats": {"mean": stats.mean, "std": stats.std}}
-        meta = meta_for(step)
-        if last_row:
-            meta["final"] = {k: last_row[k] for k in ("loss", "val_loss") if k in last_row}
-        checkpoint.save(out / "model.msgpack", tree, meta)
+def resume_or_init(config: TrainConfig, model: InteractionDenoiser, out: Path) -> tuple[TrainState, list[dict]]:
+    """-> (state, log rows): the checkpoint in ``out`` when there is one (of the same network),
+    else a fresh state (from ``init_from`` when given)."""
+    model_config = model.config
+    state = init_state(config, model, jax.random.PRNGKey(config.seed))
+    ckpt_path = out / "checkpoint.msgpack"
+    if not ckpt_path.exists():
+        return (_init_from(state, config.init_from, model_config) if config.init_from else state), []
+    state, meta = checkpoint.load(ckpt_path, state)
+    if meta.get("model") != dataclasses.asdict(model_config):
+        raise ValueError(f"{ckpt_path}: checkpoint is of another model config {meta.get('model')}")
+    print(f"resuming from {ckpt_path} at step {int(state.step)}")
+    return state, _read_log(out / "log.csv", int(state.step))
 
+
+def _log_row(step: int, terms: list[LossTerms], lr: float, seconds: float) -> dict:
+    """One ``log.csv`` row: the mean of the steps' loss terms since the last row."""
+    mean = jax.tree_util.tree_map(lambda *x: float(np.mean(np.asarray(x))), *terms)
+    return {"step": step, "loss": mean.total, "mse": mean.mse, "velocity": mean.velocity,
+            "bone_length": mean.bone_length, "foot_skating": mean.foot_skating,
+            "distance_map": mean.distance_map, "relative_facing": mean.relative_facing,
+            "val_loss": "", "val_mse": "", "lr": lr, "seconds": round(seconds, 2)}
+
+
+def checkpoint_step(out: Path, state: TrainState, rows: list[dict], meta: dict, stats: rep.NormStats) -> None:
+    """Write the checkpoint, the log, its plot and ``model.msgpack`` (EMA parameters, what
+    sampling loads) for the state at ``meta["step"]``."""
+    checkpoint.save(out / "checkpoint.msgpack", state, meta)
+    _write_log(out / "log.csv", rows)
+    model_meta = dict(meta)
+    if rows:
+        model_meta["final"] = {k: rows[-1][k] for k in ("loss", "val_loss") if k in rows[-1]}
+    tree = {"params": state.ema_params, "stats": {"mean": stats.mean, "std": stats.std}}
+    checkpoint.save(out / "model.msgpack", tree, model_meta)
+    if len(rows) > 1:
+        _plot_log(rows, out / "loss.png")
+
+
+def _compiled_steps(config: TrainConfig, model: InteractionDenoiser, stats: rep.NormStats, weights: LossWeights,
+                    motion_types: tuple[str, ...]):
+    """-> (train step, validation loss) for the run's motion type (the null type is the last row)."""
+    schedule = cosine_schedule(config.diffusion_steps)
+    motion_index = motion_types.index(config.motion_type)
+    return (make_train_step(config, model, schedule, stats, weights, motion_index, len(motion_types)),
+            make_eval_loss(config, model, schedule, stats, weights, motion_index))
+
+
+def _validation(eval_fn, state: TrainState, data: _Data) -> dict:
+    """Validation loss and MSE of the EMA parameters at fixed noise (the same key every time)."""
+    terms = eval_fn(state.ema_params, data.val, jax.random.PRNGKey(12345), data.val_valid, data.feature_valid)
+    return {"val_loss": float(terms.total), "val_mse": float(terms.mse)}
+
+
+def _nan_stop(step: int, config: TrainConfig, loss: float, saved_step: int | None, out: Path) -> FloatingPointError:
+    where = (f"stopped, the last good checkpoint at step {saved_step} is kept in {out / 'checkpoint.msgpack'}"
+             if saved_step is not None else "stopped before any checkpoint was written")
+    return FloatingPointError(f"loss became {loss} between steps {step - config.log_every} and {step}; {where}")
+
+
+def train(config: TrainConfig, train_data: np.ndarray, val_data: np.ndarray, stats: rep.NormStats,
+          motion_types: tuple[str, ...] = ("salsa",), extra_meta: dict | None = None, progress: bool = True,
+          weights: LossWeights = LossWeights(), train_valid: np.ndarray | None = None,
+          val_valid: np.ndarray | None = None, feature_valid: np.ndarray | None = None) -> dict:
+    """Train (or resume) in ``config.out``; returns the final record.
+
+    ``train_valid [N, F]`` / ``val_valid [M, F]`` (frames) and ``feature_valid [262]`` are the
+    dataset's validity masks (``MotionDataset``); None means everything is real data. Files in
+    ``config.out``: see :func:`checkpoint_step`.
+    """
+    from tqdm import tqdm
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if config.motion_type not in motion_types:
+        raise ValueError(f"motion type {config.motion_type!r} not in {motion_types}")
+    model = InteractionDenoiser(config.denoiser_config(len(motion_types)))
+    stats = rep.NormStats(jnp.asarray(stats.mean, jnp.float32), jnp.asarray(stats.std, jnp.float32))
+    state, rows = resume_or_init(config, model, out)
+    step_fn, eval_fn = _compiled_steps(config, model, stats, weights, motion_types)
+    data = _device_data(config, train_data, val_data, train_valid, val_valid, feature_valid)
+    meta = {"model": dataclasses.asdict(model.config), "train_config": dataclasses.asdict(config),
+            "motion_types": list(motion_types), **(extra_meta or {})}
     start = int(state.step)
     t0 = time.time() - (float(rows[-1]["seconds"]) if rows else 0.0)
-    saved_step = start if ckpt_path.exists() else None
+    saved_step = start if (out / "checkpoint.msgpack").exists() else None
     bar = tqdm(total=config.steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)
     acc: list[LossTerms] = []
     lr_schedule = learning_rate(config)
     compile_t = time.time()
     for s in range(start, config.steps):
-        state, terms = step_fn(state, data, data_valid, fe_valid)
+        state, terms = step_fn(state, data.train, data.train_valid, data.feature_valid)
         if s == start:
             jax.block_until_ready(terms.total)
-            compile_seconds = time.time() - compile_t
-            bar.write(f"compiled train step in {compile_seconds:.1f}s "
+            bar.write(f"compiled train step in {time.time() - compile_t:.1f}s "
                       f"({count_params(state.params) / 1e6:.2f}M parameters)")
         acc.append(terms)
         step = s + 1
         if step % config.log_every == 0 or step == config.steps:
-            mean = jax.tree_util.tree_map(lambda *x: float(np.mean(np.asarray(x))), *acc)
-            acc = []
-            if not math.isfinite(mean.total) or not _finite(state.params):
+            row, acc = _log_row(step, acc, float(lr_schedule(step)), time.time() - t0), []
+            if not math.isfinite(row["loss"]) or not _finite(state.params):
                 bar.close()
-                raise FloatingPointError(
-                    f"loss became {mean.total} between steps {step - config.log_every} and {step}; "
-                    + (f"stopped, the last good checkpoint at step {saved_step} is kept in {ckpt_path}"
-                    if saved_step is not None else "stopped before any checkpoint was written")
-                )
-            row = {"step": step, "loss": mean.total, "mse": mean.mse, "velocity": mean.velocity,
-                   "bone_length": mean.bone_length, "foot_skating": mean.foot_skating,
-                   "distance_map": mean.distance_map, "relative_facing": mean.relative_facing,
-                   "val_loss": "", "val_mse": "", "lr": float(lr_schedule(step)),
-                   "seconds": round(time.time() - t0, 2)}
-            if val is not None and (step % config.val_every == 0 or step == config.steps):
-                vt = eval_fn(state.ema_params, val, val_key, val_v, fe_valid)
-                row["val_loss"], row["val_mse"] = float(vt.total), float(vt.mse)
+                raise _nan_stop(step, config, row["loss"], saved_step, out)
+            if data.val is not None and (step % config.val_every == 0 or step == config.steps):
+                row.update(_validation(eval_fn, state, data))
             rows.append(row)
-            bar.set_postfix(loss=f"{mean.total:.4f}", val=row["val_loss"] and f"{row['val_loss']:.4f}")
+            bar.set_postfix(loss=f"{row['loss']:.4f}", val=row["val_loss"] and f"{row['val_loss']:.4f}")
         bar.update(1)
-        if step % config.ckpt_every == 0 or step == config.steps:
-            if _finite(state.params):
-                checkpoint.save(ckpt_path, state, meta_for(step))
-                saved_step = step
-                _write_log(log_path, rows)
-                save_model(step, rows[-1] if rows else None)
-                if len(rows) > 1:
-                    _plot_log(rows, out / "loss.png")
+        if (step % config.ckpt_every == 0 or step == config.steps) and _finite(state.params):
+            checkpoint_step(out, state, rows, {"step": step, **meta}, stats)
+            saved_step = step
     bar.close()
+    return _record(out, state, rows)
+
+
+def _record(out: Path, state: TrainState, rows: list[dict]) -> dict:
+    """The run's final record (also written as ``record.json``)."""
     record = {"steps": int(state.step), "parameters": count_params(state.params)}
     if rows:
         record["final_loss"] = rows[-1]["loss"]

@@ -28,7 +28,6 @@ from typing import Literal, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mcia import representation as rep
 from mcia.data.skeleton import PELVIS

@@ -133,6 +133,37 @@ def place_runner(runner: RunnerState, mesh: Mesh | None) -> RunnerState:
                        sharding.replicate(runner.update, mesh))
 
 
+def _epoch(carry, batch, apply_fn, config: PPOConfig):
+    """One epoch over a rollout ``batch = (traj, advantages, targets)`` (leading ``[T, E]``):
+    shuffled minibatches, one gradient step each. -> ((train state, key), losses [M, 4])."""
+    ts, key = carry
+    key, k_perm = jax.random.split(key)
+    size = config.num_envs * config.rollout_steps
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((size,) + x.shape[2:]), batch)
+    perm = jax.random.permutation(k_perm, size)
+    shape = (config.num_minibatches, size // config.num_minibatches)
+    shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), flat)
+
+    def minibatch_step(ts, mb):
+        t, adv, tgt = mb
+        (loss, aux), grads = jax.value_and_grad(ppo_loss, has_aux=True)(ts.params, apply_fn, t, adv, tgt, config)
+        return ts.apply_gradients(grads=grads), (loss, *aux)
+
+    ts, losses = jax.lax.scan(minibatch_step, ts, shuffled)
+    return (ts, key), losses
+
+
+def update_metrics(traj: Transition, losses, update: jax.Array) -> dict:
+    """An update's metrics: every entry of the environment's ``info`` averaged over the steps
+    (``episode_*`` entries over the steps that ended an episode), rewards, losses, entropy."""
+    done = traj.done.astype(jnp.float32)
+    finished = jnp.maximum(done.sum(), 1.0)
+    info = {k: (jnp.sum(v * done) / finished if k.startswith("episode_") else v.mean()) for k, v in traj.info.items()}
+    names = ("loss", "value_loss", "actor_loss", "entropy")
+    return {"update": update, "mean_reward": traj.reward.mean(), **info, "episodes": done.sum(),
+            **{name: losses[i].mean() for i, name in enumerate(names)}}
+
+
 def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     """-> an object with pure ``init``, ``update``, ``train_chunk`` and ``train``.
 
@@ -142,8 +173,6 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     sharding.check_divisible(config.num_envs, mesh, "num_envs")
     by_env = lambda tree: sharding.constrain_batch(tree, mesh)  # noqa: E731
     network = make_network(config)
-    batch_size = config.num_envs * config.rollout_steps
-    minibatch = batch_size // config.num_minibatches
 
     def lr_schedule(count):
         total = config.num_updates * config.update_epochs * config.num_minibatches
@@ -175,39 +204,9 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
         _, last_value = jax.vmap(lambda o: network.apply(runner.train_state.params, o))(runner.obs)
         advantages, targets = gae(traj.value, traj.reward, traj.done, last_value, config.gamma, config.gae_lambda)
 
-        def epoch(carry, _):
-            ts, key = carry
-            key, k_perm = jax.random.split(key)
-            flat = jax.tree_util.tree_map(lambda x: x.reshape((batch_size,) + x.shape[2:]), (traj, advantages, targets))
-            perm = jax.random.permutation(k_perm, batch_size)
-            shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape((config.num_minibatches, minibatch) + x.shape[1:]), flat)
-
-            def minibatch_step(ts, mb):
-                t, adv, tgt = mb
-                grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
-                (loss, aux), grads = grad_fn(ts.params, network.apply, t, adv, tgt, config)
-                return ts.apply_gradients(grads=grads), (loss, *aux)
-
-            ts, losses = jax.lax.scan(minibatch_step, ts, shuffled)
-            return (ts, key), losses
-
+        epoch = lambda carry, _: _epoch(carry, (traj, advantages, targets), network.apply, config)  # noqa: E731
         (ts, key), losses = jax.lax.scan(epoch, (runner.train_state, runner.key), None, config.update_epochs)
-        done = traj.done.astype(jnp.float32)
-        finished = jnp.maximum(done.sum(), 1.0)
-        # Every entry of the environment's info, averaged over steps (``episode_*`` entries over
-        # the steps that ended an episode).
-        info = {k: (jnp.sum(v * done) / finished if k.startswith("episode_") else v.mean())
-                for k, v in traj.info.items()}
-        metrics = {
-            "update": runner.update + 1,
-            "mean_reward": traj.reward.mean(),
-            **info,
-            "episodes": done.sum(),
-            "loss": losses[0].mean(),
-            "value_loss": losses[1].mean(),
-            "actor_loss": losses[2].mean(),
-            "entropy": losses[3].mean(),
-        }
+        metrics = update_metrics(traj, losses, runner.update + 1)
         # The same layout in as out, so that chunk after chunk reuses one compiled program.
         return shard_runner(RunnerState(ts, runner.env_state, runner.obs, key, runner.update + 1), mesh), metrics
 

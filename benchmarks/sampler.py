@@ -1,4 +1,4 @@
-"""Speed of the DDIM sampler on this CPU (issue 3, item 7).
+"""Speed of the DDIM sampler on this CPU.
 
     python -m benchmarks.sampler [--batches 1 8 32] [--intergen-batches 1 8] [--no-sweep]
 

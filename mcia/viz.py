@@ -1,4 +1,4 @@
-"""Pictures (SPEC §6): stick-figure animations, the paper's key-frame figures, HD densities and
+"""Pictures (docs/METHOD.md §7): stick-figure animations, the paper's key-frame figures, HD densities and
 learning curves.
 
 numpy + matplotlib (Agg) only, so it runs anywhere a result needs looking at. Positions are world

@@ -1,4 +1,4 @@
-"""Schedule, cooperative denoiser and DDIM sampler (SPEC §3), on tiny models and few frames."""
+"""Schedule, cooperative denoiser and DDIM sampler (docs/METHOD.md §3), on tiny models and few frames."""
 
 from __future__ import annotations
 

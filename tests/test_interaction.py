@@ -1,4 +1,4 @@
-"""The coordinatable interaction space (issue 4): the re-grouping tables, guided unit clips,
+"""The coordinatable interaction space: the re-grouping tables, guided unit clips,
 virtual partners and imaginary fillers, scenes of any size, the planner's environment, and the
 generate entry point (its outputs and its argument checks).
 

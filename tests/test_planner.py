@@ -1,4 +1,4 @@
-"""The transition planner (issue 5): permutation equivariance of the policy, GAE, the PPO loss
+"""The transition planner: permutation equivariance of the policy, GAE, the PPO loss
 pieces, a tiny end-to-end ``train``, chunking and checkpoint resume, and ``experiments.ppo``
 end to end on a tiny model file.
 

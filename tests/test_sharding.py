@@ -1,4 +1,4 @@
-"""Batch axes over devices (issue 7): sharded results equal single-device results.
+"""Batch axes over devices: sharded results equal single-device results.
 
 The device checks run in one subprocess with four forced host devices
 (``XLA_FLAGS=--xla_force_host_platform_device_count=4``, ``JAX_PLATFORMS=cpu``) so that this test

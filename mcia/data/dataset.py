@@ -11,7 +11,7 @@ per frame, ``feature_valid`` per feature) and the training loss ignores what the
 
 A window is ``window`` frames of features ``[2, window, 262]`` computed from ``window + 1``
 frames of positions (the last frame only feeds the velocities and contacts), canonicalised to
-person A at its first frame (SPEC §2.2). Trials are split whole (never windows) into train and
+person A at its first frame (docs/METHOD.md §2). Trials are split whole (never windows) into train and
 held-out pairs. The cache is keyed by the SHA-256 of the source files and the window settings,
 so editing or replacing a source file rebuilds it.
 """
@@ -36,7 +36,7 @@ from mcia.data.skeleton import FPS, PELVIS
 # Bump when the meaning of cached arrays changes.
 CACHE_VERSION = 2
 
-# Held-out pairs (SPEC §2: split by trial). 05 and 12 are clean trials (no glitch notes in
+# Held-out pairs (docs/METHOD.md §1: split by trial). 05 and 12 are clean trials (no glitch notes in
 # SOURCE.md) with typical partner distances (medians 0.81 and 0.68 m).
 DEFAULT_TEST_TRIALS = ("05", "12")
 

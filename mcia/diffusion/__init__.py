@@ -1,4 +1,4 @@
-"""Two-character interaction diffusion (SPEC §3): noise schedule, cooperative denoiser, DDIM sampler."""
+"""Two-character interaction diffusion (docs/METHOD.md §3): noise schedule, cooperative denoiser, DDIM sampler."""
 
 from mcia.diffusion.denoiser import (
     DenoiserConfig,

@@ -1,4 +1,4 @@
-"""InterGen-style cooperative two-person denoiser ``g(x_t, t, motion_type) -> x0`` (SPEC §3).
+"""InterGen-style cooperative two-person denoiser ``g(x_t, t, motion_type) -> x0`` (docs/METHOD.md §3).
 
 Both persons go through the same blocks (shared weights). Persons stay a tensor axis of
 size 2 throughout, ``[B, 2, frames, width]``, so every Dense and the self-attention run once
@@ -147,7 +147,7 @@ class CooperativeBlock(nn.Module):
 
 
 class InteractionDenoiser(nn.Module):
-    """``g(x_t, t, motion_type) -> x0``: predicts the clean two-person window (SPEC §3)."""
+    """``g(x_t, t, motion_type) -> x0``: predicts the clean two-person window (docs/METHOD.md §3)."""
 
     config: DenoiserConfig
 

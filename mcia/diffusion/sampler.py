@@ -1,4 +1,4 @@
-"""DDIM sampling with inpainting and classifier guidance on x0 (SPEC §3, the paper's Algorithm 1).
+"""DDIM sampling with inpainting and classifier guidance on x0 (docs/METHOD.md §3, the paper's Algorithm 1).
 
 One ``lax.scan`` over the DDIM steps; each step:
 

@@ -106,7 +106,7 @@ def learning_rate(config: TrainConfig) -> optax.Schedule:
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """AdamW with warm-up and cosine decay, gradient-norm clipping (SPEC §3)."""
+    """AdamW with warm-up and cosine decay, gradient-norm clipping (docs/METHOD.md §3)."""
     return optax.chain(
         optax.clip_by_global_norm(config.grad_clip),
         optax.adamw(learning_rate(config), weight_decay=config.weight_decay),

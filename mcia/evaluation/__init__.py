@@ -1,4 +1,4 @@
-"""Evaluation (SPEC §6): motion-quality metrics on joint positions, shared by every experiment."""
+"""Evaluation (docs/METHOD.md §7): motion-quality metrics on joint positions, shared by every experiment."""
 
 from mcia.evaluation.motion_metrics import (
     PENETRATION_THRESHOLD_M,

@@ -1,1 +1,1 @@
-"""The coordinatable interaction space (SPEC §4) and the planner's environment (SPEC §5)."""
+"""The coordinatable interaction space (docs/METHOD.md §4) and the planner's environment (docs/METHOD.md §6)."""

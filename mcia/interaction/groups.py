@@ -1,4 +1,4 @@
-"""Re-groupings of a four-character planning unit (SPEC §4).
+"""Re-groupings of a four-character planning unit (docs/METHOD.md §4).
 
 An action is a partition of the unit's four characters into blocks of one or two. There are
 10: the 3 perfect matchings (actions 0-2, so restricting to matchings is ``actions < 3``),

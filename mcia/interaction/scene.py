@@ -1,4 +1,4 @@
-"""Scenes of any size (SPEC §4 "Large scenes", "Adding characters").
+"""Scenes of any size (docs/METHOD.md §4 "Large scenes", "Adding characters").
 
 A scene holds a fixed capacity of character slots (a multiple of four), so that adding
 characters never changes a shape and never recompiles: a slot is *real* when it holds a

@@ -1,4 +1,4 @@
-"""The coordinatable interaction space: guided, inpainted generation of a unit's groups (SPEC §4).
+"""The coordinatable interaction space: guided, inpainted generation of a unit's groups (docs/METHOD.md §4).
 
 Per clip, each group ``(a, b)`` of a four-character unit takes its members' last ``H``
 observed frames (world features), expresses them in the group's canonical frame, and draws a
@@ -69,7 +69,7 @@ class SpaceConfig:
 
 def group_frame(history: jax.Array) -> rep.CanonicalFrame:
     """Canonical frame of a group from its members' observed world features ``[2, H, 262]``
-    (A's pelvis and facing at the first observed frame, SPEC §2.2)."""
+    (A's pelvis and facing at the first observed frame, docs/METHOD.md §2)."""
     return rep.canonical_frame(rep.features_to_positions(history))
 
 

@@ -1,4 +1,4 @@
-"""The transition planner (SPEC §5): a permutation-aware policy network and PPO.
+"""The transition planner (docs/METHOD.md §6): a permutation-aware policy network and PPO.
 
 A trained planner is a checkpoint with ``meta["kind"] == "planner"`` (written by
 ``experiments.ppo``); :func:`load_policy` turns it into a scene policy

@@ -1,4 +1,4 @@
-"""The transition planner's network (SPEC §5): a permutation-aware policy over re-groupings.
+"""The transition planner's network (docs/METHOD.md §6): a permutation-aware policy over re-groupings.
 
 Each character's observation is encoded by one shared MLP; each possible *block* (the 6 pairs
 and the 4 singles) gets a score from its members' encodings (symmetric in the two members),

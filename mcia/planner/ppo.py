@@ -1,4 +1,4 @@
-"""PPO for the transition planner, in the purejaxrl style (SPEC §5).
+"""PPO for the transition planner, in the purejaxrl style (docs/METHOD.md §6).
 
 ``make_train(config, env, env_params)`` returns pure functions: ``init(key) -> RunnerState``,
 ``update(runner) -> (runner, metrics)`` (one PPO update: a ``lax.scan`` over environment steps

@@ -38,7 +38,8 @@ from mcia.cli import parse_config, run_main
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import episodes as EV
-from mcia.evaluation.methods import data_jerk_for, fmt, policy_for, run_method, space_for
+from mcia.evaluation import reference as REF
+from mcia.evaluation.methods import fmt, policy_for, run_method, space_for
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig
@@ -80,14 +81,14 @@ class ApplicationsConfig:
 
 def adding_episode(net, key, config, space, bank, start_fn, clip_fn):
     """One episode in which a pair joins after every clip. -> (positions [T, C, w, 22, 3],
-    partner [T, C], real per clip [T, C])."""
+    partner [T, C], real per clip [T, C], raw (un-blended) positions [T, C, w, 22, 3])."""
     capacity = config.max_characters
     k_start, key = jax.random.split(key)
     scene, first = start_fn(net, k_start, config.start_characters, space, capacity, config.spacing)
     yaw_grid, origin_grid = SC.placement_frames(capacity, capacity, config.spacing, key=jax.random.fold_in(key, 7))
     # The start scene centres the grid on its first pairs; newcomers take the next grid spots.
     shift = origin_grid[: config.start_characters // 2].mean(axis=0)
-    positions, partners, reals = [first.positions[0]], [first.partner[0]], [scene.real]
+    positions, partners, reals, raws = [first.positions[0]], [first.partner[0]], [scene.real], [first.raw_positions[0]]
     for k in range(1, config.clips):
         real_now = int(np.asarray(scene.real).sum())
         if real_now < capacity:
@@ -101,21 +102,22 @@ def adding_episode(net, key, config, space, bank, start_fn, clip_fn):
         positions.append(clip.positions[0])
         partners.append(clip.partner[0])
         reals.append(scene.real)
-    return jnp.stack(positions), jnp.stack(partners), jnp.stack(reals)
+        raws.append(clip.raw_positions[0])
+    return jnp.stack(positions), jnp.stack(partners), jnp.stack(reals), jnp.stack(raws)
 
 
-def run_adding(net, config, policy, space, keys):
+def run_adding(net, config, policy, space, keys, radii):
     """The adding_characters row: seeds one after another (units are re-formed on the host);
     each clip is a one-clip ``rollout``, compiled once (the capacity fixes every shape)."""
     bank = E.generate_bank(net, jax.random.PRNGKey(config.seed + 77), 16, space)
     start_fn = jax.jit(SC.start_scene, static_argnums=(2, 3, 4, 5))
     clip_fn = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 1, policy, space))
-    metrics_fn = jax.jit(EV.episode_metrics)
+    metrics_fn = jax.jit(lambda p, q, r, raw: EV.episode_metrics(p, q, r, EV.TS_HALF, raw, radii))
     all_metrics, first_episode = [], None
     t0 = time.time()
     for i, k in enumerate(keys):
-        pos, partner, real = adding_episode(net, k, config, space, bank, start_fn, clip_fn)
-        all_metrics.append(metrics_fn(pos, partner, real))
+        pos, partner, real, raw = adding_episode(net, k, config, space, bank, start_fn, clip_fn)
+        all_metrics.append(metrics_fn(pos, partner, real, raw))
         if i == 0:
             first_episode = (pos, partner, real)
         print(f"  adding_characters seed {i + 1}/{len(keys)}: {time.time() - t0:.0f} s", flush=True)
@@ -124,7 +126,7 @@ def run_adding(net, config, policy, space, keys):
 
 
 def adding_figure(episode, out: Path) -> Path:
-    pos, partner, real = (np.asarray(x) for x in episode)
+    pos, partner, real = (np.asarray(x) for x in episode[:3])
     t, c, w = pos.shape[:3]
     final = real[-1] > 0
     world = np.moveaxis(pos, 1, 0).reshape(c, t * w, 22, 3)[final]
@@ -143,15 +145,18 @@ def adding_figure(episode, out: Path) -> Path:
 
 def table_markdown(rows: list[dict], notes: list[str]) -> str:
     lines = ["# Table 2: extended applications", "",
-             "| application | N | TS ↓ | AUJ ↓ | HD (m) ↑ | non-partner < 0.3 m | foot skating (m/frame) | seeds |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| application | N | TS ↓ | TS_raw ↓ | seam jump (m) | HD (m) ↑ | non-partner < 0.3 m | non-partner contact > 2 cm "
+             "| foot skating (m/frame) | PFC ↓ | FID_k ↓ | FID_g ↓ | FID_i ↓ | seeds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r.get("unavailable"):
-            lines.append(f"| {r['method']} | {r['characters']} | not available: {r['unavailable']} | | | | | |")
+            lines.append(f"| {r['method']} | {r['characters']} | not available: {r['unavailable']} |" + " |" * 11)
             continue
-        lines.append(f"| {r['method']} | {r['characters']} | {fmt(r['TS'], r['TS_std'])} | {fmt(r['AUJ'])} | "
-                     f"{fmt(r['HD'], r['HD_std'])} | {100 * r['non_partner_close_share']:.3f} % | "
-                     f"{fmt(r['foot_skating'], digits=4)} | {r['seeds']} |")
+        lines.append(f"| {r['method']} | {r['characters']} | {fmt(r['TS'], r['TS_std'])} | {fmt(r['TS_raw'])} | "
+                     f"{fmt(r['seam_jump_m'])} | {fmt(r['HD'], r['HD_std'])} | {100 * r['non_partner_close_share']:.2f} % | "
+                     f"{100 * r['contact_depth_share']:.2f} % | {fmt(r['foot_skating'], digits=4)} | "
+                     f"{fmt(r['PFC'], digits=2)} | {fmt(r['FID_k'], digits=2)} | {fmt(r['FID_g'], digits=2)} | "
+                     f"{fmt(r['FID_i'], digits=2)} | {r['seeds']} |")
     return "\n".join(lines + [""] + notes) + "\n"
 
 
@@ -161,16 +166,19 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     model = pretrained.load_model(config.model)
     net = model.net()
-    data_jerk, _ = data_jerk_for(model, config.data, config.cache)
-    policy = policy_for("learned_planner", config.planner)
-    space = space_for("learned_planner", config.space)
+    ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)
+    data_jerk, fid_ref = float(ref["data_mean_jerk"]), REF.feature_stats(ref)
+    policy = policy_for("Ours", config.planner)
+    space = space_for("Ours", config.space)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
     rows, timing, notes = [], {}, []
 
-    def batched_row(name, net_, n, jerk, figure):
-        metrics, episodes, compile_s, run_s = run_method(net_, "learned_planner", n, config.clips, config.space,
-                                                         config.spacing, policy, keys, None, keep_episodes=True)
-        row = {"method": name, "characters": n, **EV.summarize(metrics, jerk), "compile_s": round(compile_s, 1)}
+    def batched_row(name, net_, n, reference, figure):
+        metrics, episodes, compile_s, run_s = run_method(net_, "Ours", n, config.clips, config.space, config.spacing,
+                                                         policy, keys, None, keep_episodes=True,
+                                                         radii=reference["bone_radii"])
+        row = {"method": name, "characters": n, "compile_s": round(compile_s, 1),
+               **EV.summarize(metrics, float(reference["data_mean_jerk"]), REF.feature_stats(reference))}
         viz.transition_keyframes(episodes, name.replace("_", " "), out / figure)
         timing[name] = round(run_s / config.seeds, 3)
         return row
@@ -178,14 +186,14 @@ def main(argv: list[str] | None = None) -> dict:
     for name in config.rows:
         t0 = time.time()
         if name == "adding_characters":
-            metrics, episode, run_s = run_adding(net, config, policy, space, keys)
+            metrics, episode, run_s = run_adding(net, config, policy, space, keys, ref["bone_radii"])
             rows.append({"method": name, "characters": config.max_characters,
-                         "start_characters": config.start_characters, **EV.summarize(metrics, data_jerk)})
+                         "start_characters": config.start_characters, **EV.summarize(metrics, data_jerk, fid_ref)})
             adding_figure(episode, out / "adding_characters_keyframes.png")
             timing[name] = round(run_s / config.seeds, 3)
         elif name.startswith("large_scene_"):
             n = int(name.rsplit("_", 1)[1])
-            rows.append(batched_row(name, net, n, data_jerk, f"{name}_keyframes.png"))
+            rows.append(batched_row(name, net, n, ref, f"{name}_keyframes.png"))
         elif name == "transfer_fighting":
             path = Path(config.fighting_model)
             if not path.is_file():
@@ -193,13 +201,15 @@ def main(argv: list[str] | None = None) -> dict:
                              "unavailable": f"no fighting model at {path} (train one: see mcia/assets/fighting/TRAINING.md)"})
                 continue
             fighting = pretrained.load_model(path)
-            f_jerk, f_data = data_jerk_for(fighting, "", config.cache)
-            row = batched_row(name, fighting.net(), config.transfer_characters, f_jerk, f"{name}_keyframes.png")
+            f_ref, f_where = REF.reference_for(path, fighting, config.space.new, "", config.cache)
+            f_jerk = float(f_ref["data_mean_jerk"])
+            row = batched_row(name, fighting.net(), config.transfer_characters, f_ref, f"{name}_keyframes.png")
             row["model"] = str(path)
             row["motion_type"] = fighting.motion_types[0]
             rows.append(row)
             notes.append(f"transfer_fighting: the salsa-trained planner unchanged on `{path.name}` "
-                         f"({fighting.motion_types[0]}); AUJ against the SBU held-out mean jerk {f_jerk:.4f}. "
+                         f"({fighting.motion_types[0]}); AUJ, FIDs and contact radii against the SBU reference "
+                         f"({f_where}; mean jerk {f_jerk:.4f}). "
                          "SBU Kinect data: research use only, cite Yun et al., CVPR Workshops (HAU3D) 2012.")
         r = rows[-1]
         if not r.get("unavailable"):
@@ -209,7 +219,8 @@ def main(argv: list[str] | None = None) -> dict:
     notes = [f"Seeds {config.seeds}, {config.clips} clips an episode, {config.space.sampler.num_steps} DDIM steps, the learned "
              f"planner (`{config.planner}`); dance rows against the salsa data's mean jerk {data_jerk:.4f}. "
              f"adding_characters: {config.start_characters} characters at the start, a pair joins after every clip up "
-             f"to {config.max_characters} (metrics over the frames each character is in the scene)."] + notes
+             f"to {config.max_characters} (metrics over the frames each character is in the scene). Columns as in "
+             f"Table 1; dance reference statistics: {ref_where}."] + notes
     (out / "table2.md").write_text(table_markdown(rows, notes))
     (out / "table2.json").write_text(json.dumps({"rows": rows, "config": dataclasses.asdict(config)}, indent=2))
     print((out / "table2.md").read_text())

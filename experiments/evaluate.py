@@ -1,21 +1,27 @@
-"""Table 1 of the paper on our data: independent pairs, random planning, the learned planner.
+"""Table 1 of the paper on our data, with paired intervals: InterGen, InterGen†, Ours and two controls.
 
     python -m experiments.evaluate [--seeds 32] [--characters 4 16] [--clips 6] [--planner PATH] --out DIR
 
-Each method runs ``seeds`` episodes per scene size; the episodes of one (method, size) are ONE
-jit-compiled call, ``vmap`` over seed keys (the same keys for every method). Methods (SPEC §6):
+Each method runs ``seeds`` episodes per scene size on the SAME seed keys; the episodes of one
+(method, size), metrics included, are ONE jit-compiled call, ``vmap`` over the keys. Methods
+(``mcia.evaluation.methods``; the paper's names):
 
-- ``independent_pairs``: InterGen as is — each pair continues with its partner, no cross-group
-  guidance, no re-grouping — started on the same grid as the other methods;
-- ``independent_pairs_origin``: the same, but every pair generated in its own canonical frame at
-  the origin, as a two-character model places it when it knows nothing of the others;
-- ``random_planning``: the coordinatable space (guidance on) with uniformly random re-groupings;
-- ``learned_planner``: the coordinatable space driven by the planner (the shipped one, or ``--planner``).
+- ``InterGen``: independent pairs, each generated in its own canonical frame at the origin, as a
+  two-character model places it when it knows nothing of the others;
+- ``InterGen†``: the coordinatable space (cross-group guidance on) with random re-groupings;
+- ``Ours``: the coordinatable space driven by the learned planner (the shipped one, or ``--planner``);
+- ``independent_pairs_grid``: independent pairs started on the grid (hip distance set by the spacing);
+- ``keep_partners``: the space with guidance, nobody re-groups (guidance-made jerk without planning).
 
-Writes ``table1.md`` (mean ± std over seeds; the paper's claims checked), ``table1.json``
-(``{"rows": [...]}``), ``hd_density.png`` (paper Fig. 6), ``ts_curves.png`` (the mean jerk
-curve around the seams), ``transition_keyframes.png`` (paper Fig. 7 style) and prints, last,
-one JSON line with the seconds per seed of each method and size.
+Every claim is tested on the paired seeds: the difference of the two methods' statistics and its
+95 % seed-bootstrap interval; a claim holds only when the interval excludes 0 on the claimed
+side, otherwise it is "not shown". The realism and contact references (the data's FID
+Gaussians, capsule radii, mean jerk) are recomputed from the held-out data when it is present
+and checked against the model's shipped ``reference.npz``, which is used when it is not.
+
+Writes ``table1.md``, ``table1.json`` (``{"rows": [...], "claims": [...]}``), ``hd_density.png``
+(paper Fig. 6), ``ts_curves.png`` (mean jerk around the seams, output and un-blended),
+``transition_keyframes_*.png`` and prints, last, one JSON line with the seconds per seed.
 """
 
 from __future__ import annotations
@@ -33,14 +39,18 @@ from mcia.cli import parse_config, run_main
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import episodes as EV
-from mcia.evaluation.methods import METHODS, Method, data_jerk_for, fmt, policy_for, run_method
+from mcia.evaluation import realism as R
+from mcia.evaluation import reference as REF
+from mcia.evaluation import stats as ST
+from mcia.evaluation.methods import METHODS, PAPER_TABLE1, Method, fmt, policy_for, run_method
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig
 
 
-LABELS = {"independent_pairs": "independent pairs", "independent_pairs_origin": "independent pairs (at the origin)",
-          "random_planning": "random planning", "learned_planner": "learned planner"}
+SLUGS = {"InterGen": "intergen", "InterGen†": "intergen_dagger", "Ours": "ours",
+         "independent_pairs_grid": "independent_pairs_grid", "keep_partners": "keep_partners"}
+FID_RESAMPLES = 1000  # seed resamples of an FID claim (each one a pooled FID per method)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +62,8 @@ class EvaluateConfig:
     methods: tuple[Method, ...] = METHODS  # methods to run
     planner: str = "learned"  # the shipped planner, or a planner checkpoint
     model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the two-character model
-    # Source data for the data's mean jerk; "" = the model's training data
+    # Source data for the reference statistics; "" = the model's training data (the shipped
+    # reference.npz beside the model when that is absent)
     data: str = ""
     cache: str = cache_field()  # dataset cache directory
     space: SpaceConfig = E.PLANNING_SPACE  # the space the planner was trained in
@@ -64,51 +75,73 @@ class EvaluateConfig:
         unknown = sorted(set(self.methods) - set(METHODS))
         if unknown:
             raise ValueError(f"--methods: unknown {unknown}; known: {list(METHODS)}")
-        if self.seeds < 1 or self.clips < 2 or not self.characters or min(self.characters) < 2:
-            raise ValueError(f"--seeds >= 1, --clips >= 2 and --characters >= 2 needed, got "
+        if self.seeds < 2 or self.clips < 2 or not self.characters or min(self.characters) < 2:
+            raise ValueError(f"--seeds >= 2, --clips >= 2 and --characters >= 2 needed, got "
                              f"{self.seeds}, {self.clips}, {self.characters}")
 
 
-def table_markdown(rows: list[dict], title: str, notes: list[str]) -> str:
-    lines = [f"# {title}", "",
-             "| method | N | TS ↓ | AUJ ↓ | HD (m) ↑ | non-partner < 0.3 m | foot skating (m/frame) | TS at re-groupings | seeds |",
-             "|---|---|---|---|---|---|---|---|---|"]
+def paper_cell(method: str, key: str) -> str:
+    value = PAPER_TABLE1.get(method, {}).get(key)
+    return f" ({value:.3f})" if value is not None else ""
+
+
+def table_markdown(rows: list[dict], claims: list[dict]) -> list[str]:
+    lines = ["| method | N | TS ↓ (paper) | TS_raw ↓ | seam jump (m) | HD (m) ↑ (paper) | partner hip (m) | "
+             "non-partner < 0.3 m | non-partner contact > 2 cm | foot skating (m/frame) | PFC ↓ | FID_k ↓ | FID_g ↓ | "
+             "FID_i ↓ | partner tenure (clips) | distinct partners | seeds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['characters']} | {fmt(r['TS'], r['TS_std'])} | {fmt(r['AUJ'])} | "
-            f"{fmt(r['HD'], r['HD_std'])} | {100 * r['non_partner_close_share']:.3f} % | {fmt(r['foot_skating'], digits=4)} | "
-            f"{fmt(r['TS_regroup'])} ({r['regroup_transitions']}) | {r['seeds']} |")
-    lines += [""] + notes
-    return "\n".join(lines) + "\n"
+            f"| {r['method']} | {r['characters']} | {fmt(r['TS'])}{paper_cell(r['method'], 'TS')} | {fmt(r['TS_raw'])} | "
+            f"{fmt(r['seam_jump_m'])} | {fmt(r['HD'], r['HD_std'])}{paper_cell(r['method'], 'HD')} | "
+            f"{fmt(r['partner_hip_distance_m'])} | {100 * r['non_partner_close_share']:.2f} % | "
+            f"{100 * r['contact_depth_share']:.2f} % | {fmt(r['foot_skating'], digits=4)} | {fmt(r['PFC'], digits=2)} | "
+            f"{fmt(r['FID_k'], digits=2)} | {fmt(r['FID_g'], digits=2)} | {fmt(r['FID_i'], digits=2)} | "
+            f"{fmt(r['partner_tenure_clips'], digits=2)} | {fmt(r['distinct_partners_mean'], digits=2)} | {r['seeds']} |")
+    lines += ["", "| claim | N | difference | 95 % interval | seeds | verdict |", "|---|---|---|---|---|---|"]
+    for c in claims:
+        lo, hi = c["ci95"]
+        lines.append(f"| {c['claim']} | {c['characters']} | {c['difference']:+.4f} | [{lo:+.4f}, {hi:+.4f}] | "
+                     f"{c['seeds']} | {ST.verdict(c)} |")
+    return lines
 
 
-def claims(rows: list[dict], modes: dict) -> list[str]:
-    """The paper's claims, checked on these rows (one line each)."""
+# (claim, statistic name, method a, method b, direction): "a <direction> b" on the paired seeds.
+CLAIMS = (
+    ("TS(Ours) < TS(InterGen†)", "TS", "Ours", "InterGen†", "less"),
+    ("TS_raw(Ours) < TS_raw(InterGen†)", "TS_raw", "Ours", "InterGen†", "less"),
+    ("TS(Ours) < TS(keep_partners)", "TS", "Ours", "keep_partners", "less"),
+    ("HD(Ours) > HD(InterGen)", "HD", "Ours", "InterGen", "greater"),
+    ("non-partner close share(Ours) < share(InterGen)", "non_partner_close_share", "Ours", "InterGen", "less"),
+    ("non-partner contact share(Ours) < share(InterGen)", "contact_depth_share", "Ours", "InterGen", "less"),
+    ("foot skating(Ours) < foot skating(InterGen)", "foot_skating", "Ours", "InterGen", "less"),
+    ("FID_k(Ours) < FID_k(InterGen)", "FID_k", "Ours", "InterGen", "less"),
+    ("FID_i(Ours) < FID_i(InterGen)", "FID_i", "Ours", "InterGen", "less"),
+)
+SEED_FIELDS = {"HD": "hip_distance", "non_partner_close_share": "close_share", "contact_depth_share": "contact_share",
+               "foot_skating": "foot_skating"}
+
+
+def claim_entries(results: dict, n: int, fid_reference: dict) -> list[dict]:
+    """Every claim of ``CLAIMS`` whose two methods ran at size ``n``: the statistic's difference and
+    its paired seed-bootstrap interval (``mcia.evaluation.stats``)."""
     out = []
-    by = {(r["method"], r["characters"]): r for r in rows}
-    for n in sorted({r["characters"] for r in rows}):
-        ind, rnd, lrn = (by.get((m, n)) for m in ("independent_pairs", "random_planning", "learned_planner"))
-        origin = by.get(("independent_pairs_origin", n))
-        if rnd and lrn:
-            ok = lrn["TS"] < rnd["TS"]
-            out.append(f"- N={n}: learned planner TS {lrn['TS']:.3f} {'<' if ok else '>='} random planning "
-                       f"{rnd['TS']:.3f} — claim {'holds' if ok else 'does not hold'}.")
-        for other in (rnd, lrn):
-            if ind and other:
-                ok = other["HD"] > ind["HD"]
-                fewer = other["non_partner_close_share"] < ind["non_partner_close_share"]
-                out.append(f"- N={n}: {other['method']} HD {other['HD']:.3f} {'>' if ok else '<='} independent "
-                           f"pairs {ind['HD']:.3f} ({'holds' if ok else 'does not hold'}); non-partner close share "
-                           f"{100 * other['non_partner_close_share']:.3f} % vs {100 * ind['non_partner_close_share']:.3f} % "
-                           f"({'fewer' if fewer else 'not fewer'}).")
-        for other in (rnd, lrn):
-            if origin and other:
-                out.append(f"- N={n}: {other['method']} HD {other['HD']:.3f} vs independent pairs at the origin "
-                           f"{origin['HD']:.3f}; non-partner close share {100 * other['non_partner_close_share']:.3f} % "
-                           f"vs {100 * origin['non_partner_close_share']:.3f} %.")
-    for (method, n), k in sorted(modes.items()):
-        out.append(f"- N={n}: {method} hip-distance density has {k} mode(s)"
-                   + (" (the paper's two: partners, others)." if method == "learned_planner" and k >= 2 else "."))
+    for text, stat, a, b, direction in CLAIMS:
+        if (a, n) not in results or (b, n) not in results or (stat.startswith("FID_") and not fid_reference):
+            continue  # a method did not run, or no FID reference (no FIDs in the rows either)
+        ma, mb = (jax.tree_util.tree_map(np.asarray, results[(m, n)][0]) for m in (a, b))
+        if stat in ("TS", "TS_raw"):
+            field = "jerk_sum" if stat == "TS" else "raw_jerk_sum"
+            entry = ST.statistic_claim(text, n, EV.peak_jerk, (getattr(ma, field), ma.jerk_count),
+                                       (getattr(mb, field), mb.jerk_count), direction)
+        elif stat.startswith("FID_"):
+            name = next(k for k in R.FEATURE_SETS if k[0] == stat[-1])
+            ref = fid_reference[name]
+            entry = ST.statistic_claim(text, n, lambda c, t, o: EV.pooled_fid(c, t, o, ref), tuple(getattr(ma, name)),
+                                       tuple(getattr(mb, name)), direction, resamples=FID_RESAMPLES)
+        else:
+            entry = ST.claim(text, n, getattr(ma, SEED_FIELDS[stat]), getattr(mb, SEED_FIELDS[stat]), direction)
+        out.append(entry)
     return out
 
 
@@ -119,8 +152,10 @@ def plot_outputs(results: dict, out: Path, data_jerk: float, n_plot: int) -> Non
         if n != n_plot:
             continue
         edges, hp, ho = EV.hip_histograms(metrics)
-        series[LABELS[method]] = (edges, hp + ho)
-        curves[LABELS[method]] = EV.seam_curve(metrics)
+        series[method] = (edges, hp + ho)
+        curves[method] = EV.seam_curve(metrics)
+        count = max(float(np.asarray(metrics.jerk_count).sum()), 1.0)
+        curves[f"{method} (un-blended)"] = np.asarray(metrics.raw_jerk_sum).sum(axis=0) / count
     if series:
         viz.plot_binned_densities(series, out / "hd_density.png", xlabel=f"hip distance (m), N = {n_plot}",
                                   xmax=6.0)
@@ -131,11 +166,24 @@ def plot_outputs(results: dict, out: Path, data_jerk: float, n_plot: int) -> Non
                         ylabel="jerk (m / frame³)", title=f"mean jerk around the clip seams, N = {n_plot}")
 
 
+def reference_notes(ref: dict, where: str) -> list[str]:
+    return [f"Reference statistics: {where}; {int(ref['windows'])} windows, their last {int(ref['frames'])} frames "
+            f"(a clip's generated part). The data: mean jerk {float(ref['data_mean_jerk']):.4f}, foot skating "
+            f"{float(ref['data_foot_skating']):.4f} m/frame, PFC {float(ref['data_pfc']):.2f}, partner hip distance "
+            f"{float(ref['data_partner_hip_distance_m']):.3f} m, partner capsule contact > 2 cm "
+            f"{100 * float(ref['data_partner_contact_share']):.2f} % of frames; FID floor (two halves of the real "
+            f"windows): FID_k {float(ref['floor_FID_k']):.2f}, FID_g {float(ref['floor_FID_g']):.2f}, "
+            f"FID_i {float(ref['floor_FID_i']):.2f}."]
+
+
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(EvaluateConfig, argv, description=__doc__)
+    t_start = time.time()
     model = pretrained.load_model(config.model)
     net = model.net()
-    data_jerk, data_dir = data_jerk_for(model, config.data, config.cache)
+    ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)
+    data_jerk = float(ref["data_mean_jerk"])
+    fid_reference = REF.feature_stats(ref)
     mesh = sharding.make_mesh(config.devices or None)
     sharding.check_divisible(config.seeds, mesh, "--seeds")
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
@@ -146,36 +194,58 @@ def main(argv: list[str] | None = None) -> dict:
     for n in config.characters:
         for method in config.methods:
             policy = policy_for(method, config.planner)
-            keep = n == n_plot and method in ("learned_planner", "random_planning")
+            keep = n == n_plot and method in ("Ours", "InterGen†")
             metrics, episodes, compile_s, run_s = run_method(net, method, n, config.clips, config.space, config.spacing,
-                                                             policy, keys, mesh, keep)
-            row = {"method": method, "characters": n, **EV.summarize(metrics, data_jerk)}
+                                                             policy, keys, mesh, keep, radii=ref["bone_radii"])
+            row = {"method": method, "characters": n, **EV.summarize(metrics, data_jerk, fid_reference),
+                   "paper": PAPER_TABLE1.get(method)}
             rows.append(row)
-            results[(method, n)] = (metrics, episodes)
+            results[(method, n)] = (metrics, None)
             edges, hp, ho = EV.hip_histograms(metrics)
             modes[(method, n)] = EV.count_modes(hp + ho, edges)
             row["hd_modes"] = modes[(method, n)]
             timing.setdefault(method, {})[str(n)] = round(run_s / config.seeds, 3)
             timing.setdefault("compile_s", {})[f"{method}_{n}"] = round(compile_s, 1)
-            print(f"{method:18s} N={n:3d}: TS {row['TS']:.4f} AUJ {row['AUJ']:.3f} HD {row['HD']:.3f} ± {row['HD_std']:.3f} "
-                  f"close {100 * row['non_partner_close_share']:.3f} % skate {row['foot_skating']:.4f} "
+            print(f"{method:22s} N={n:3d}: TS {row['TS']:.4f} TS_raw {row['TS_raw']:.4f} jump {row['seam_jump_m']:.3f} "
+                  f"HD {row['HD']:.3f} close {100 * row['non_partner_close_share']:.2f} % contact "
+                  f"{100 * row['contact_depth_share']:.2f} % skate {row['foot_skating']:.4f} PFC {row['PFC']:.2f} "
+                  f"FID_k {row['FID_k']:.2f} FID_g {row['FID_g']:.2f} FID_i {row['FID_i']:.2f} "
                   f"({run_s:.1f} s run, {compile_s:.1f} s compile)", flush=True)
             if episodes is not None:
-                viz.transition_keyframes(episodes, LABELS[method], out / f"transition_keyframes_{method}.png")
-    notes = [f"Seeds {config.seeds}, {config.clips} clips an episode ({config.clips - 1} transitions per character), "
-             f"{config.space.sampler.num_steps} DDIM steps, model `{Path(config.model).name}`, data mean jerk {data_jerk:.4f} "
-             f"(held-out windows of `{data_dir}`). TS: peak of the mean jerk curve over ±{EV.TS_HALF} frames around "
-             f"every clip seam of every real character (FlowMDM); AUJ: sum of |curve − data mean jerk|; "
-             f"TS at re-groupings: the same over seams where the character's partner changes (count in brackets).",
-             "", "Claims of the paper, checked:"] + claims(rows, modes)
-    (out / "table1.md").write_text(table_markdown(rows, "Table 1: scene methods", notes))
-    (out / "table1.json").write_text(json.dumps({"rows": rows, "config": dataclasses.asdict(config)}, indent=2))
+                viz.transition_keyframes(episodes, method, out / f"transition_keyframes_{SLUGS[method]}.png")
+            del episodes
+    claims = [c for n in config.characters for c in claim_entries(results, n, fid_reference)]
+    notes = [f"Seeds {config.seeds} (the same keys for every method), {config.clips} clips an episode "
+             f"({config.clips - 1} transitions per character), {config.space.sampler.num_steps} DDIM steps, model "
+             f"`{Path(config.model).name}`. In brackets: the paper's Table 1 (one number per method, size not stated).",
+             "",
+             f"TS: peak of the mean jerk curve over ±{EV.TS_HALF} frames around every clip seam of every real character "
+             "(FlowMDM), on the output; TS_raw: the same on the motion as the model made it, before seam blending; "
+             "seam jump: the pelvis step from the last observed frame to the first generated one, before blending. "
+             "HD: mean hip distance of all real pairs (± std over seeds); partner hip: of partners only. "
+             "Non-partner contact: (character, frame) samples whose capsule body (21 bones, radii scaled to the data's "
+             "bodies) is more than 2 cm inside a non-partner's. PFC: EDGE's physical foot contact score (×10⁴) per "
+             "one-clip window. FID_k / FID_g / FID_i: Fréchet distance of kinetic / geometric / interaction features "
+             "of one-clip windows to the held-out data's, normalised by the data's statistics (Bailando). "
+             "Partner tenure: clips a partnership lasts; distinct partners: per character per episode.",
+             "",
+             "Claims: the difference of the two methods' statistics on the same seeds and its 95 % seed-bootstrap "
+             "interval; a claim holds only when the interval excludes 0 on the claimed side, else it is not shown.",
+             ""] + reference_notes(ref, ref_where)
+    modes_line = ", ".join(f"{m} N={n}: {k}" for (m, n), k in sorted(modes.items()))
+    notes += ["", f"Hip-distance density modes (the paper: two for Ours, partners and others): {modes_line}."]
+    text = "\n".join(["# Table 1: scene methods", ""] + table_markdown(rows, claims) + [""] + notes) + "\n"
+    (out / "table1.md").write_text(text)
+    reference_summary = {k: float(ref[k]) for k in REF.SCALARS}
+    (out / "table1.json").write_text(json.dumps({"rows": rows, "claims": claims, "reference": reference_summary,
+                                                 "reference_source": ref_where,
+                                                 "config": dataclasses.asdict(config)}, indent=2))
     plot_outputs(results, out, data_jerk, n_plot)
     summary = {"seconds_per_seed": timing, "seeds": config.seeds, "devices": sharding.mesh_size(mesh) if mesh else 1,
-               "out": str(out)}
-    print((out / "table1.md").read_text())
+               "total_s": round(time.time() - t_start, 1), "out": str(out)}
+    print(text)
     print(json.dumps(summary))
-    return {"rows": rows, **summary}
+    return {"rows": rows, "claims": claims, **summary}
 
 
 if __name__ == "__main__":

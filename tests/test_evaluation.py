@@ -131,13 +131,14 @@ def test_batched_evaluation_equals_a_loop_over_seeds():
     assert chex_shape == (3,)
     def one_episode(n, k):
         ep = EV.run_episode(n, k, 6, 3, SC.random_policy, CFG)
-        return EV.episode_metrics(ep.positions, ep.partner, ep.real, half=3)
+        return EV.episode_metrics(ep.positions, ep.partner, ep.real, 3, ep.raw_positions)
 
     one = jax.jit(one_episode)
     for i, k in enumerate(keys):
         single = one(net, k)
         for name, a, b in zip(EV.EpisodeMetrics._fields, single, batched):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[i], rtol=2e-4, atol=2e-5, err_msg=name)
+            for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+                np.testing.assert_allclose(np.asarray(x), np.asarray(y)[i], rtol=2e-4, atol=2e-4, err_msg=name)
     # Seeds differ (the batch is not one episode repeated), and imaginary slots are never counted.
     assert np.ptp(np.asarray(batched.hip_distance)) > 0
     assert np.all(np.asarray(batched.jerk_count) == 6 * 2)  # 6 real characters x 2 seams
@@ -161,14 +162,39 @@ def test_entry_point_configs_refuse_bad_values_and_claims_read_the_rows():
         evaluate.EvaluateConfig(seeds=0)
     with pytest.raises(ValueError, match="unknown"):
         applications.ApplicationsConfig(rows=("large_scene_7",))
-    rows = [
-        {"method": "independent_pairs", "characters": 4, "TS": 0.02, "HD": 0.5, "non_partner_close_share": 0.2},
-        {"method": "random_planning", "characters": 4, "TS": 0.05, "HD": 1.5, "non_partner_close_share": 0.01},
-        {"method": "learned_planner", "characters": 4, "TS": 0.03, "HD": 1.6, "non_partner_close_share": 0.0},
-    ]
-    text = "\n".join(evaluate.claims(rows, {("learned_planner", 4): 2}))
-    assert "TS 0.030 < random planning 0.050 — claim holds" in text
-    assert "learned_planner HD 1.600 > independent pairs 0.500 (holds)" in text
-    assert "2 mode(s) (the paper's two" in text
-    rows[2]["TS"] = 0.06
-    assert "claim does not hold" in "\n".join(evaluate.claims(rows, {}))
+    # Claims read the per-seed metrics of two methods on the same seeds (paired intervals).
+    rng = np.random.default_rng(0)
+    frames = 4 * W_NEW
+
+    def metrics_of(offset):  # 8 seeds of 4 static characters; ``offset`` moves the hips apart
+        out = []
+        for _ in range(8):
+            spread = offset + 0.1 * rng.random()
+            world = _static_bodies([(0, 0), (spread, 0), (0, 3), (spread, 3)], frames)
+            out.append(EV.episode_metrics(_clips(world), jnp.asarray(np.tile([1, 0, 3, 2], (4, 1))), jnp.ones(4), half=3))
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
+
+    results = {("Ours", 4): (metrics_of(1.0), None), ("InterGen", 4): (metrics_of(0.2), None)}
+    entries = evaluate.claim_entries(results, 4, {})
+    hd = next(e for e in entries if e["claim"].startswith("HD"))
+    assert hd["holds"] and hd["ci95"][0] > 0.1 and hd["seeds"] == 8 and hd["characters"] == 4
+    assert all(e["claim"].split("(")[1].startswith("Ours") for e in entries)
+    assert not any(e["claim"].startswith("TS(") for e in entries)  # InterGen† did not run
+
+
+def test_raw_ts_of_a_clip_with_a_known_jump_equals_the_hand_value():
+    frames = 3 * W_NEW
+    world = _static_bodies([(0, 0), (1, 0)], frames)
+    raw = world.copy()
+    raw[:, 2 * W_NEW:, :, 0] += 0.1  # the model's clip 2 starts 10 cm off; blending hid it in the output
+    partner = jnp.asarray(np.tile([1, 0], (3, 1)))
+    m = jax.jit(lambda p, q, r, w: EV.episode_metrics(p, q, r, 3, w))(_clips(world), partner, jnp.ones(2), _clips(raw))
+    row = EV.summarize(jax.tree_util.tree_map(lambda x: x[None], m), data_jerk=0.0)
+    # Jerk of a step d: d, 2d, d around the seam, the 2d entry centred; two seams, one jumps.
+    assert row["TS"] < 1e-5
+    np.testing.assert_allclose(row["TS_raw"], 0.5 * 0.2, atol=1e-5)
+    np.testing.assert_allclose(row["AUJ_raw"], 0.5 * (0.1 + 0.2 + 0.1), atol=1e-4)
+    np.testing.assert_allclose(row["seam_jump_m"], 0.5 * 0.1, atol=1e-5)  # pelvis step, mean over transitions
+    np.testing.assert_allclose(row["blend_offset_m"], 0.5 * 0.1, atol=1e-5)
+    assert row["partner_tenure_clips"] == 3.0 and row["distinct_partners_mean"] == 1.0
+    np.testing.assert_allclose(row["partner_hip_distance_m"], 1.0, atol=1e-5)

@@ -10,6 +10,15 @@ real character is cut out around every clip seam (``TS_HALF`` jerk entries eithe
 entry centred on the seam), averaged over all transitions, and TS is the peak of that mean
 curve; AUJ is the sum over the window of ``|mean curve - data mean jerk|``. Seams where a
 character's partner changes are also averaged on their own (``TS_regroup``).
+
+Seam blending makes every output seam smooth whatever the planner chose, so the same numbers are
+also taken on the motion as the model made it (``raw_positions``: every clip before blending):
+``TS_raw`` / ``AUJ_raw``; per seam, the pelvis jump (3-D, last observed frame -> first generated
+frame as made) and the blend offset (how far blending moved that first frame). Realism
+(:mod:`mcia.evaluation.realism`: per-clip feature moments for FID_k / FID_g / FID_i, EDGE's
+PFC) and capsule body contact (:mod:`mcia.evaluation.contact`) are in the same compiled call;
+the FIDs are finished on host from the pooled moments against the reference statistics
+(:mod:`mcia.evaluation.reference`).
 """
 
 from __future__ import annotations
@@ -23,7 +32,10 @@ import numpy as np
 
 from mcia import representation as rep
 from mcia import sharding
+from mcia.data.skeleton import PELVIS
+from mcia.evaluation import contact as CT
 from mcia.evaluation import motion_metrics as mm
+from mcia.evaluation import realism as R
 from mcia.evaluation import scene_metrics as sm
 from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig
@@ -47,6 +59,63 @@ class EpisodeMetrics(NamedTuple):
     hist_partner: jax.Array  # [HIST_BINS] hip-distance samples of partners (pairs x frames)
     hist_other: jax.Array  # [HIST_BINS] of non-partners
     new_pairs: jax.Array  # [] pairs formed that did not exist in the clip before
+    raw_jerk_sum: jax.Array  # [2 TS_HALF + 1] jerk_sum of the un-blended motion
+    seam_jump: jax.Array  # [] sum over transitions of the raw pelvis jump at the seam (m)
+    blend_offset: jax.Array  # [] sum over transitions of the blend offset of the first frame (m)
+    partner_hip_distance: jax.Array  # [] mean over partnered (pair, frame) samples (m)
+    partner_tenure: jax.Array  # [] clips a partnership lasts, mean over real characters
+    distinct_partners: jax.Array  # [] partners a real character had, mean
+    pfc: jax.Array  # [] EDGE's PFC, mean over real (clip, character) windows
+    contact_share: jax.Array  # [] (character, frame) samples deeper than 2 cm into a non-partner
+    contact_depth: jax.Array  # [] their mean depth (m)
+    partner_contact_share: jax.Array  # [] the same against the partner
+    partner_contact_depth: jax.Array  # []
+    kinetic: R.Moments  # feature moments of the real (clip, character) windows
+    geometric: R.Moments
+    interaction: R.Moments  # of the real partner pairs of each clip
+
+
+def clip_major(positions: jax.Array) -> jax.Array:
+    """``[T, C, w, 22, 3]`` -> ``[C, T w, 22, 3]`` (each character's frames in order)."""
+    t, c, w = positions.shape[:3]
+    return jnp.moveaxis(positions, 1, 0).reshape(c, t * w, positions.shape[3], 3)
+
+
+def seam_steps(positions: jax.Array, raw_positions: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per seam (clips 1 .. T-1) and character, metres: the pelvis jump from the last observed
+    frame (the previous clip's output) to the first generated frame as the model made it, and
+    the blend offset (the output's first frame minus the raw one). ``[T, C, w, 22, 3]`` twice ->
+    (``[T - 1, C]``, ``[T - 1, C]``)."""
+    last = positions[:-1, :, -1, PELVIS]
+    first_raw, first_out = raw_positions[1:, :, 0, PELVIS], positions[1:, :, 0, PELVIS]
+    norm = lambda x: jnp.sqrt(jnp.sum(x * x, axis=-1))  # noqa: E731
+    return norm(first_raw - last), norm(first_out - first_raw)
+
+
+def partner_tenure(partner: jax.Array, r_clip: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """partner ``[T, C]``, real ``[T, C]`` -> (clips per partnership ``[C]``: real clips over
+    1 + partner changes; distinct partners ``[C]``)."""
+    c = partner.shape[1]
+    changes = jnp.sum((partner[1:] != partner[:-1]) * r_clip[1:] * r_clip[:-1], axis=0)
+    tenure = jnp.sum(r_clip, axis=0) / (1.0 + changes)
+    had = (partner[:, :, None] == jnp.arange(c)[None, None, :]) & (r_clip[:, :, None] > 0)  # [T, C, C]
+    return tenure, jnp.sum(jnp.any(had, axis=0), axis=-1).astype(jnp.float32)
+
+
+def window_moments(positions: jax.Array, partner: jax.Array, r_clip: jax.Array) -> dict[str, R.Moments]:
+    """Feature moments of an episode's clips: kinetic and geometric over the real (clip,
+    character) windows, interaction over each clip's real partner pairs (each pair once).
+    positions ``[T, C, w, 22, 3]``, partner and real ``[T, C]``."""
+    t, c = partner.shape
+    people = positions.reshape(t * c, *positions.shape[2:])
+    w_people = r_clip.reshape(-1)
+    mate = jnp.maximum(partner, 0)
+    other = jnp.take_along_axis(positions, mate[:, :, None, None, None], axis=1)  # [T, C, w, 22, 3]
+    pairs = jnp.stack([positions, other], axis=2).reshape(t * c, 2, *positions.shape[2:])
+    w_pairs = ((partner > jnp.arange(c)[None]) * r_clip * jnp.take_along_axis(r_clip, mate, axis=1)).reshape(-1)
+    return {"kinetic": R.moment_sums(R.kinetic_features(people), w_people),
+            "geometric": R.moment_sums(R.geometric_features(people), w_people),
+            "interaction": R.moment_sums(R.interaction_features(pairs), w_pairs)}
 
 
 def seam_windows(curve: jax.Array, seams: jax.Array, half: int = TS_HALF) -> jax.Array:
@@ -62,11 +131,14 @@ def seam_windows(curve: jax.Array, seams: jax.Array, half: int = TS_HALF) -> jax
     return jnp.moveaxis(curve[:, idx], 1, 0)  # [S, C, 2h+1]
 
 
-def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, half: int = TS_HALF) -> EpisodeMetrics:
+def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, half: int = TS_HALF,
+                    raw_positions: jax.Array | None = None, radii: jax.Array | None = None) -> EpisodeMetrics:
     """Metrics of one episode.
 
     Args:
       positions: ``[T, C, w, 22, 3]`` world joint positions of each clip's new frames.
+      raw_positions: the same before seam blending (None: the output, i.e. no blending).
+      radii: ``[21]`` capsule radii (``reference["bone_radii"]``; None: the nominal body's).
       partner: ``[T, C]`` partner slot during each clip (-1 single).
       real: ``[C]`` 1 for real characters (imaginary slots are never measured), or ``[T, C]``
         per clip when characters join during the episode (a seam counts for a character real in
@@ -79,7 +151,10 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
         raise ValueError(f"episode_metrics: real must be [{c}] or [{t}, {c}], got {real.shape}")
     if 2 * half + 4 > 2 * w or t < 2:
         raise ValueError(f"episode_metrics: need >= 2 clips of > {half + 2} frames, got {t} clips of {w}")
-    world = jnp.moveaxis(positions, 1, 0).reshape(c, t * w, positions.shape[3], 3)  # [C, F, 22, 3]
+    raw_positions = positions if raw_positions is None else raw_positions
+    chex.assert_equal_shape([positions, raw_positions])
+    radii = jnp.asarray(CT.NOMINAL_RADII_M if radii is None else radii, positions.dtype)
+    world = clip_major(positions)  # [C, F, 22, 3]
     frame_partner = jnp.repeat(partner, w, axis=0)  # [F, C]
     r_clip = jnp.broadcast_to((real > 0).astype(jnp.float32), (t, c))  # [T, C]
     r_frame = jnp.repeat(r_clip, w, axis=0).T  # [C, F]
@@ -96,6 +171,16 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
     skate = mm.foot_skating(world)  # [C] over all frames; weighted by real frames below
     in_all = (frames_real > 0).astype(jnp.float32)
     jerk_real = jnp.sum(jnp.pad(curve, ((0, 0), (0, 3))) * r_frame, axis=1) / jnp.maximum(frames_real, 1.0)
+    raw_windows = seam_windows(mm.jerk_curve(clip_major(raw_positions)), seams, half)
+    jump, offset = seam_steps(positions, raw_positions)
+    partnered = pair_w * is_partner
+    tenure, distinct = partner_tenure(partner, r_clip)
+    pfc = R.physical_foot_contact(positions)  # [T, C]
+    depths = CT.scene_contact(world, frame_partner, r_frame.T, radii)
+    contact_share, contact_depth = CT.contact_summary(depths.non_partner, depths.non_partner_weight)
+    partner_share, partner_depth = CT.contact_summary(depths.partner, depths.partner_weight)
+    moments = window_moments(positions, partner, r_clip)
+    real_mean = lambda x: jnp.sum(x * in_all) / jnp.maximum(jnp.sum(in_all), 1.0)  # noqa: E731
     return EpisodeMetrics(
         hip_distance=sm.hip_distance(world, r_frame.T),
         close_share=sm.non_partner_close_share(world, frame_partner, r_frame.T),
@@ -108,6 +193,18 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
         hist_partner=hist(pair_w * is_partner),
         hist_other=hist(other_w),
         new_pairs=sm.new_pairs(partner, r_clip[-1]).astype(jnp.float32),
+        raw_jerk_sum=jnp.einsum("sc,sck->k", weight, raw_windows),
+        seam_jump=jnp.sum(weight * jump),
+        blend_offset=jnp.sum(weight * offset),
+        partner_hip_distance=jnp.sum(d * partnered) / jnp.maximum(jnp.sum(partnered), 1.0),
+        partner_tenure=real_mean(tenure),
+        distinct_partners=real_mean(distinct),
+        pfc=jnp.sum(pfc * r_clip) / jnp.maximum(jnp.sum(r_clip), 1.0),
+        contact_share=contact_share,
+        contact_depth=contact_depth,
+        partner_contact_share=partner_share,
+        partner_contact_depth=partner_depth,
+        **moments,
     )
 
 
@@ -134,14 +231,16 @@ def run_episode(net, key: jax.Array, characters: int, clips: int, policy, config
 
 def make_evaluator(characters: int, clips: int, policy, config: SpaceConfig, capacity: int | None = None,
                    spacing: float = SC.PAIR_SPACING, facing: str = "random", half: int = TS_HALF,
-                   keep_episodes: bool = False, mesh=None):
+                   keep_episodes: bool = False, mesh=None, radii=None):
     """``evaluate(net, keys [K]) -> EpisodeMetrics`` with a leading ``[K]`` axis (and the
-    episodes when ``keep_episodes``): one ``jit`` of ``vmap`` over seeds. With a ``mesh`` the
-    seed axis is split over its devices (K must be a multiple of the device count)."""
+    episodes when ``keep_episodes``): one ``jit`` of ``vmap`` over seeds, metrics included.
+    With a ``mesh`` the seed axis is split over its devices (K must be a multiple of the device
+    count). ``radii``: ``[21]`` capsule radii of the contact metric (None: nominal)."""
+    radii = None if radii is None else np.asarray(radii, np.float32)
 
     def one(net, key):
         ep = run_episode(net, key, characters, clips, policy, config, capacity, spacing, facing)
-        metrics = episode_metrics(ep.positions, ep.partner, ep.real, half)
+        metrics = episode_metrics(ep.positions, ep.partner, ep.real, half, ep.raw_positions, radii)
         return (metrics, ep) if keep_episodes else metrics
 
     batched = jax.vmap(one, in_axes=(None, 0))
@@ -170,21 +269,42 @@ def data_mean_jerk(windows: np.ndarray, valid: np.ndarray | None = None) -> floa
     return float(jnp.mean(mm.jerk_curve(pos)))
 
 
-def summarize(metrics: EpisodeMetrics, data_jerk: float) -> dict:
+def peak_jerk(jerk_sum, jerk_count) -> float:
+    """TS of seeds: the peak of their mean seam curve, ``jerk_sum [K, L]``, ``jerk_count [K]``."""
+    return float((np.sum(jerk_sum, axis=0) / max(float(np.sum(jerk_count)), 1.0)).max())
+
+
+def pooled_fid(count, total, outer, reference: R.GaussianStats) -> float:
+    """FID of seeds' pooled feature moments (``[K]``, ``[K, D]``, ``[K, D, D]``) against a reference."""
+    return R.fid(R.stats_from_moments(R.Moments(count, total, outer)), reference)
+
+
+def summarize(metrics: EpisodeMetrics, data_jerk: float, fid_reference: dict | None = None) -> dict:
     """A Table 1 row's numbers from a batch of episodes (leading seed axis).
 
     TS is the peak of the mean seam curve over all transitions of all seeds; TS_std the std of
     the per-seed peaks. HD, the close share and foot skating are means over seeds (HD_std: std).
+    TS_raw / AUJ_raw the same on the un-blended motion; seam_jump_m and blend_offset_m means over
+    transitions. ``fid_reference``: ``{feature set: GaussianStats}`` (``reference.feature_stats``)
+    for FID_k / FID_g / FID_i of the pooled windows (None: no FIDs).
     """
     m = jax.tree_util.tree_map(np.asarray, metrics)
     k = m.hip_distance.shape[0]
     mean_curve = m.jerk_sum.sum(axis=0) / max(m.jerk_count.sum(), 1.0)
+    raw_curve = m.raw_jerk_sum.sum(axis=0) / max(m.jerk_count.sum(), 1.0)
     per_seed = m.jerk_sum / np.maximum(m.jerk_count[:, None], 1.0)
     regroup = m.regroup_count.sum()
+    transitions = max(float(m.jerk_count.sum()), 1.0)
+    fids = {f"FID_{name[0]}": (pooled_fid(*getattr(m, name), fid_reference[name]) if fid_reference else None)
+            for name in R.FEATURE_SETS}
     row = {
         "TS": float(mean_curve.max()),
         "TS_std": float(per_seed.max(axis=1).std()),
+        "TS_raw": float(raw_curve.max()),
         "AUJ": float(np.abs(mean_curve - data_jerk).sum()),
+        "AUJ_raw": float(np.abs(raw_curve - data_jerk).sum()),
+        "seam_jump_m": float(m.seam_jump.sum() / transitions),
+        "blend_offset_m": float(m.blend_offset.sum() / transitions),
         "HD": float(m.hip_distance.mean()),
         "HD_std": float(m.hip_distance.std()),
         "non_partner_close_share": float(m.close_share.mean()),
@@ -194,6 +314,15 @@ def summarize(metrics: EpisodeMetrics, data_jerk: float) -> dict:
         "new_pairs_per_episode": float(m.new_pairs.mean()),
         "mean_jerk": float(m.mean_jerk.mean()),
         "data_mean_jerk": float(data_jerk),
+        "contact_depth_share": float(m.contact_share.mean()),
+        "contact_depth_mean_m": float(m.contact_depth.mean()),
+        "partner_contact_depth_share": float(m.partner_contact_share.mean()),
+        "partner_contact_depth_mean_m": float(m.partner_contact_depth.mean()),
+        "partner_hip_distance_m": float(m.partner_hip_distance.mean()),
+        "partner_tenure_clips": float(m.partner_tenure.mean()),
+        "distinct_partners_mean": float(m.distinct_partners.mean()),
+        "PFC": float(m.pfc.mean()),
+        **fids,
         "seeds": int(k),
     }
     return row

@@ -21,27 +21,39 @@ from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig
 from mcia.planner import policy_by_name
 
-METHODS = ("independent_pairs", "independent_pairs_origin", "random_planning", "learned_planner")
-Method = Literal["independent_pairs", "independent_pairs_origin", "random_planning", "learned_planner"]
+# The paper's rows (Table 1) under the paper's names, and two controls:
+# InterGen: independent pairs, each in its own frame at the origin (what a two-character model
+#   does when it knows nothing of the others); InterGen†: the coordinatable space with random
+#   re-grouping; Ours: the space driven by the learned planner; independent_pairs_grid:
+#   independent pairs started on the grid; keep_partners: the space with guidance and nobody
+#   re-grouping (separates guidance-made jerk from planning).
+METHODS = ("InterGen", "InterGen†", "Ours", "independent_pairs_grid", "keep_partners")
+Method = Literal["InterGen", "InterGen†", "Ours", "independent_pairs_grid", "keep_partners"]
+INDEPENDENT = ("InterGen", "independent_pairs_grid")  # no cross-group guidance, nobody re-groups
+# The paper's Table 1 (one number per method; the paper does not say the scene size).
+PAPER_TABLE1 = {"InterGen": {"TS": 0.073, "HD": 0.567}, "InterGen†": {"TS": 0.117, "HD": 1.578},
+                "Ours": {"TS": 0.071, "HD": 1.963}}
 
 
 def space_for(method: str, space: SpaceConfig) -> SpaceConfig:
     """The method's interaction space: the cross-group guidance is off for independent pairs."""
-    guidance = dataclasses.replace(space.guidance, enabled=not method.startswith("independent_pairs"))
+    guidance = dataclasses.replace(space.guidance, enabled=method not in INDEPENDENT)
     return dataclasses.replace(space, guidance=guidance)
 
 
 def spacing_for(method: str, spacing: float) -> float:
-    """Grid spacing of the start layout: 0 puts every pair at the origin in its own frame."""
-    return 0.0 if method == "independent_pairs_origin" else spacing
+    """Grid spacing of the start layout: 0 puts every pair at the origin in its own frame (InterGen)."""
+    return 0.0 if method == "InterGen" else spacing
 
 
 def policy_for(method: str, planner: str):
     """The method's scene policy; ``planner`` names the learned one (see ``policy_by_name``)."""
-    if method.startswith("independent_pairs"):
+    if method in INDEPENDENT or method == "keep_partners":
         return SC.keep_policy
-    if method == "random_planning":
+    if method == "InterGen†":
         return SC.random_policy
+    if method != "Ours":
+        raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
     return policy_by_name(planner)
 
 
@@ -57,11 +69,12 @@ def data_jerk_for(model, data_dir: str, cache_dir: str) -> tuple[float, str]:
 
 
 def run_method(net, method: str, characters: int, clips: int, space: SpaceConfig, spacing: float, policy, keys,
-               mesh=None, keep_episodes: bool = False):
-    """Compile and run one (method, size) batch over seed ``keys [K]``.
-    -> (metrics ``[K]``, episodes or None, compile seconds, run seconds)."""
+               mesh=None, keep_episodes: bool = False, radii=None):
+    """Compile and run one (method, size) batch over seed ``keys [K]`` (``radii``: the contact
+    metric's capsule radii). -> (metrics ``[K]``, episodes or None, compile seconds, run seconds)."""
     evaluate = EV.make_evaluator(characters, clips, policy, space_for(method, space),
-                                 spacing=spacing_for(method, spacing), keep_episodes=keep_episodes, mesh=mesh)
+                                 spacing=spacing_for(method, spacing), keep_episodes=keep_episodes, mesh=mesh,
+                                 radii=radii)
     t0 = time.time()
     compiled = evaluate.lower(net, keys).compile()
     compile_s = time.time() - t0

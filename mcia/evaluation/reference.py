@@ -11,6 +11,7 @@ shipped file with a recomputation when the data is present.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -131,5 +132,55 @@ def check_reference(stored: dict, recomputed: dict, rtol: float = 1e-3, where: s
                              f"{scale:.3g}); recompute with python -m experiments.reference_stats")
 
 
-__all__ = ["FILE_NAME", "SCALARS", "check_reference", "complete_windows", "compute_reference", "feature_stats",
+def held_out_windows(model, data_dir: str = "", cache_dir: str = "data"):
+    """A model's held-out windows ``([M, 2, W, 262], valid [M, W], source dir)`` (its training
+    windows when it has no held-out pairs), or None when the source data is absent."""
+    from mcia.data.dataset import prepare
+    from mcia.diffusion.train import train_config_from_meta
+
+    data = train_config_from_meta(model.meta.get("train_config", {})).data
+    data = dataclasses.replace(data, bvh_dir=data_dir or data.bvh_dir, cache=cache_dir,
+                               test_trials=tuple(model.meta.get("data", {}).get("test_pairs", ())))
+    if not Path(data.bvh_dir).is_dir():
+        return None
+    dataset, _, _ = prepare(data)
+    if len(dataset.test):
+        return dataset.test, dataset.test_valid, data.bvh_dir
+    return dataset.train, dataset.train_valid, data.bvh_dir
+
+
+def reference_for(model_path: str | Path, model, frames: int, data_dir: str = "", cache_dir: str = "data"
+                  ) -> tuple[dict, str]:
+    """A model's reference statistics: recomputed from its data when present (and checked against
+    the shipped file when there is one of the same clip length), else the shipped file.
+    -> (statistics, where they come from, for the table's notes)."""
+    shipped = reference_path(model_path)
+    data = held_out_windows(model, data_dir, cache_dir)
+    if data is None:
+        ref = load_reference(shipped)
+        if int(ref["frames"]) != frames:
+            raise ValueError(f"{shipped}: statistics of {int(ref['frames'])}-frame windows, the clips have {frames}; "
+                             "without the data they cannot be recomputed")
+        return ref, f"shipped `{shipped.name}` ({ref['source']}; the data is not present)"
+    windows, valid, source = data
+    ref = compute_reference(windows, valid, frames=frames, source=f"held-out windows of {source}")
+    if shipped.is_file():
+        stored = load_reference(shipped)
+        if int(stored["frames"]) == frames:
+            check_reference(stored, ref, where=str(shipped))
+            return ref, f"held-out windows of `{source}`, equal to the shipped `{shipped.name}`"
+    return ref, f"held-out windows of `{source}`"
+
+
+def write_reference(model_path: str | Path, model, frames: int, data_dir: str = "", cache_dir: str = "data") -> Path:
+    """Compute a model's reference statistics from its data and write them beside it."""
+    data = held_out_windows(model, data_dir, cache_dir)
+    if data is None:
+        raise ValueError(f"{model_path}: the model's data is not present (pass its folder with --data)")
+    windows, valid, source = data
+    return save_reference(reference_path(model_path),
+                          compute_reference(windows, valid, frames=frames, source=f"held-out windows of {source}"))
+
+
+__all__ = ["FILE_NAME", "held_out_windows", "reference_for", "write_reference", "SCALARS", "check_reference", "complete_windows", "compute_reference", "feature_stats",
            "load_reference", "reference_path", "save_reference"]

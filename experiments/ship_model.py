@@ -5,7 +5,9 @@
 Reads ``RUN/model.msgpack`` (EMA parameters) and ``RUN/log.csv``, adds what later stages need
 (the data's seam jerk energy, the sigma^2 of the planner's smoothness reward) and the training
 record (command, steps, final losses, SHA-256 of the source files), writes
-``OUT/model.msgpack`` and ``OUT/TRAINING.md``.
+``OUT/model.msgpack``, ``OUT/TRAINING.md`` and ``OUT/reference.npz`` (the data's reference
+statistics for the tables: mean jerk, FID Gaussians, capsule radii; see
+``mcia.evaluation.reference``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 from mcia.cli import command_flags, parse_config, run_main
 from mcia.data.dataset import prepare
 from mcia.diffusion import pretrained
+from mcia.evaluation import reference as REF
 from mcia.diffusion.train import train_config_from_meta
 from mcia.interaction.env import data_seam_sigma2
 from mcia.interaction.space import SpaceConfig
@@ -112,7 +115,11 @@ Validation loss (EMA parameters) over training:
 Source files (SHA-256):
 
 """ + "\n".join(f"    {v}  {k}" for k, v in sorted(record["source_sha256"].items())) + "\n")
-    summary = {"path": str(path), "bytes": size, **{k: v for k, v in record.items() if k != "source_sha256"}}
+    # The tables' reference statistics beside the model, so they rebuild without the data.
+    reference = REF.write_reference(path, pretrained.load_model(path), SpaceConfig().new, "",
+                                    train_config_from_meta(tc).data.cache)
+    summary = {"path": str(path), "bytes": size, "reference": str(reference),
+               **{k: v for k, v in record.items() if k != "source_sha256"}}
     print(json.dumps(summary))
     return summary
 

@@ -20,8 +20,8 @@ from pathlib import Path
 from mcia.cli import command_flags, parse_config, run_main
 from mcia.data.dataset import prepare
 from mcia.diffusion import pretrained
-from mcia.evaluation import reference as REF
 from mcia.diffusion.train import train_config_from_meta
+from mcia.evaluation import reference as REF
 from mcia.interaction.env import data_seam_sigma2
 from mcia.interaction.space import SpaceConfig
 

@@ -219,18 +219,10 @@ class Denoised(NamedTuple):
     raw: jnp.ndarray
 
 
-def denoise_loop(
-    denoise_fn: DenoiseFn,
-    schedule: Schedule,
-    config: SamplerConfig,
-    key: jax.Array,
-    observed: jnp.ndarray,
-    mask: jnp.ndarray,
-    motion_type: jnp.ndarray,
-    null_motion_type: int | None = None,
-    guide_batch: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
-    align: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
-) -> Denoised:
+def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfig, key: jax.Array,
+                 observed: jnp.ndarray, mask: jnp.ndarray, motion_type: jnp.ndarray,
+                 null_motion_type: int | None = None, guide_batch: Callable | None = None,
+                 align: Callable | None = None) -> Denoised:
     """The whole chain for a batch ``observed, mask [B, 2, F, 262]``: one ``lax.scan`` of
     :func:`denoise_step` over the DDIM steps, from noise drawn with ``key``. -> :class:`Denoised`."""
     timesteps = ddim_timesteps(schedule.num_steps, config.num_steps)

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
-from gymnax.environments import spaces
+
+if TYPE_CHECKING:  # gymnax's package import creates jnp arrays: imported where used, after jax.distributed
+    from gymnax.environments import spaces
 
 from mcia import representation as rep
 from mcia.data.skeleton import FPS, PELVIS
@@ -178,9 +180,13 @@ class InteractionEnv:
         return G.NUM_ACTIONS
 
     def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        from gymnax.environments import spaces
+
         return spaces.Discrete(G.NUM_ACTIONS)
 
     def observation_space(self, params: EnvParams | None = None) -> spaces.Dict:
+        from gymnax.environments import spaces
+
         per = lambda d, lo=-jnp.inf, hi=jnp.inf: spaces.Box(lo, hi, (G.NUM_CHARACTERS, d), jnp.float32)  # noqa: E731
         return spaces.Dict({
             "pelvis": per(2), "facing": per(2, -1.0, 1.0), "velocity": per(2),
@@ -213,6 +219,8 @@ class InteractionEnv:
         none = Targets(jnp.zeros((0, space.window, 2)), jnp.zeros((0,)))
         clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
         r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2)
+        # The seam as the model made it (before seam blending), for measuring what the reward sees.
+        parts["seam_jerk_raw"] = jnp.mean(seam_jerk_energy(rep.features_to_positions(clip.raw_windows), space.observed))
         recent = jnp.concatenate([action[None], state.recent[:-1]])
         t = state.t + 1
         done = t >= self.config.episode_clips

@@ -1,6 +1,6 @@
 """The data's reference statistics of a shipped model, written beside it (``reference.npz``).
 
-    python -m experiments.reference_stats [--model mcia/assets/salsa/model.msgpack] [--frames 30]
+    python -m experiments.reference_stats [--model mcia/assets/fighting/model.msgpack]
 
 Reads the model's held-out windows (its training data's test pairs, rebuilt from the source
 files when the cache is stale) and writes the data's mean jerk, the FID reference Gaussians, the
@@ -18,13 +18,14 @@ from mcia.cli import parse_config, run_main
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import reference as REF
+from mcia.interaction import env as E
 from mcia.interaction.space import SpaceConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class ReferenceConfig:
     model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the shipped model the statistics go beside
-    frames: int = SpaceConfig.new  # generated frames of a clip: the FID windows' length
+    space: SpaceConfig = E.PLANNING_SPACE  # the space whose clips the tables measure (FID windows: its new frames)
     # Source data; "" = the model's training data
     data: str = ""
     cache: str = cache_field()  # dataset cache directory
@@ -32,7 +33,7 @@ class ReferenceConfig:
 
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(ReferenceConfig, argv, description=__doc__)
-    path = REF.write_reference(config.model, pretrained.load_model(config.model), config.frames, config.data,
+    path = REF.write_reference(config.model, pretrained.load_model(config.model), config.space.new, config.data,
                                config.cache)
     ref = REF.load_reference(path)
     summary = {"path": str(path), "bytes": path.stat().st_size, "windows": int(ref["windows"]),

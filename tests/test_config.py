@@ -31,6 +31,7 @@ COMMANDS = [
     ("experiments.sample_quality", "SampleQualityConfig", {"steps": "ddim-steps"}),
     ("experiments.preview", "PreviewConfig", None),
     ("experiments.ship_model", "ShipConfig", None),
+    ("experiments.reference_stats", "ReferenceConfig", None),
     ("benchmarks.env", "BenchConfig", None),
     ("benchmarks.sampler", "BenchConfig", {"steps": "ddim-steps"}),
     ("benchmarks.scaling", "ScalingConfig", None),

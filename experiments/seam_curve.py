@@ -209,16 +209,25 @@ def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[
         writer.writerows(rows)
     files = [str(out / "seam_curve.json"), str(out / "seam_curve.csv")]
     rows = [r for r in rows if _same_settings(r, config)]
-    steps = sorted({r["step"] for r in rows if r["step"] is not None})
-    if len(steps) >= 2:
+    # One curve per run (the models' directory): steps of different runs do not share an axis origin.
+    runs = {}
+    for r in rows:
+        if r["step"] is not None:
+            runs.setdefault(str(Path(r["model"]).parent), set()).add(r["step"])
+    curves = {run: sorted(s) for run, s in runs.items() if len(s) >= 2}
+    if curves:
+        steps = sorted(set().union(*curves.values()))
         table = {"step": np.asarray(steps, float)}
-        for kind in KINDS:
-            for ddim in sorted({r["ddim_steps"] for r in rows}):
-                by_step = {r["step"]: r["seam_jump_m"] for r in rows if r["kind"] == kind and r["ddim_steps"] == ddim}
-                table[f"{kind}, {ddim} DDIM steps"] = np.asarray([by_step.get(s, np.nan) for s in steps], float)
+        for run in curves:
+            for kind in KINDS:
+                for ddim in sorted({r["ddim_steps"] for r in rows}):
+                    by_step = {r["step"]: r["seam_jump_m"] for r in rows if str(Path(r["model"]).parent) == run
+                               and r["kind"] == kind and r["ddim_steps"] == ddim}
+                    name = f"{Path(run).name}: {kind}, {ddim} DDIM steps" if len(curves) > 1 else f"{kind}, {ddim} DDIM steps"
+                    table[name] = np.asarray([by_step.get(s, np.nan) for s in steps], float)
         table["data"] = np.full(len(steps), rows[0]["data_seam_jump_m"])
         files.append(str(viz.plot_curves(table, out / "seam_curve.png", "step", [k for k in table if k != "step"],
-                                         title="pelvis seam jump (median, no blending)", xlabel="training step",
+                                         title="pelvis seam jump (median, no blending)", xlabel="training step of the run",
                                          ylabel="m")))
     return files
 

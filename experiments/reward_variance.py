@@ -14,7 +14,8 @@ total sum of squares over all samples splits exactly into
 (between states; between the actions' means within a state; between keys within a state and
 action): the share ``SS_action|state / SS_total`` is what a planner can act on, the share of the
 keys is noise it cannot. ``log D`` is decomposed as well (D is heavy-tailed). Writes
-``reward_variance.json`` and prints it, last, as one JSON line.
+``reward_variance.json`` and prints it, last, as one JSON line. The samples are saved after every
+state (``reward_samples.npz``): run the same command again to continue.
 """
 
 from __future__ import annotations
@@ -67,6 +68,19 @@ def variance_shares(values: np.ndarray) -> dict:
     return {k: float(x / total) if total > 0 else 0.0 for k, x in parts.items()}
 
 
+def _resume(samples: Path, config: RewardVarianceConfig):
+    """The samples measured so far (rerun the same command to continue): -> (D, D_raw, foot
+    skating ``[states, 10, keys]``, states done)."""
+    shape = (config.states, G.NUM_ACTIONS, config.keys)
+    if not samples.exists():
+        return (*(np.zeros(shape) for _ in range(3)), 0)
+    with np.load(samples) as z:
+        if str(z["config"]) != json.dumps(dataclasses.asdict(config)):
+            raise ValueError(f"{samples}: samples of another configuration; use another --out")
+        print(f"resuming from {samples} at state {int(z['done'])}")
+        return z["D"], z["D_raw"], z["foot_skating"], int(z["done"])
+
+
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(RewardVarianceConfig, argv, description=__doc__)
     t0 = time.time()
@@ -81,9 +95,12 @@ def main(argv: list[str] | None = None) -> dict:
     _, states, _, _, _ = jax.jit(jax.vmap(env.step_env, in_axes=(0, 0, 0, None)))(
         jax.random.split(k_first, config.states), states, first, params)
     actions = jnp.repeat(jnp.arange(G.NUM_ACTIONS), config.keys)
-    d, d_raw, skate = (np.zeros((config.states, G.NUM_ACTIONS, config.keys)) for _ in range(3))
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    samples = out / "reward_samples.npz"
+    d, d_raw, skate, done = _resume(samples, config)
     h = env.space.observed
-    for s in range(config.states):
+    for s in range(done, config.states):
         state = jax.tree_util.tree_map(lambda x: x[s], states)
         keys = jax.random.split(jax.random.fold_in(k_gen, s), len(actions))
         _, new, _, _, info = step(keys, state, actions, params)
@@ -91,6 +108,7 @@ def main(argv: list[str] | None = None) -> dict:
         d[s], d_raw[s] = np.asarray(info["seam_jerk"]).reshape(shape), np.asarray(info["seam_jerk_raw"]).reshape(shape)
         pos = rep.features_to_positions(new.window[:, :, h - 1:])  # the generated frames and the one before
         skate[s] = np.asarray(jnp.mean(mm.foot_skating(pos), axis=-1)).reshape(shape)
+        np.savez(samples, D=d, D_raw=d_raw, foot_skating=skate, done=s + 1, config=json.dumps(dataclasses.asdict(config)))
         print(f"state {s + 1}/{config.states}: median D {np.median(d[s]):.1f}, D_raw {np.median(d_raw[s]):.1f} "
               f"({time.time() - t0:.0f} s)", flush=True)
     sigma2, sigma2_raw = float(params.smooth_sigma2), float(np.median(d_raw))
@@ -112,9 +130,6 @@ def main(argv: list[str] | None = None) -> dict:
         },
         "seconds": round(time.time() - t0, 1),
     }
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / "reward_samples.npz", D=d, D_raw=d_raw, foot_skating=skate)
     (out / "reward_variance.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result))
     return result

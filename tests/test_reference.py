@@ -47,3 +47,15 @@ def test_missing_or_foreign_reference_is_a_clear_error(tmp_path):
     np.savez(tmp_path / "other.npz", format=np.int32(1))
     with pytest.raises(ValueError, match="missing"):
         REF.load_reference(tmp_path / "other.npz")
+
+
+def test_without_the_data_the_shipped_file_is_used(windows, tmp_path):
+    from mcia.diffusion import pretrained
+
+    model = pretrained.load_model(pretrained.DEFAULT_MODEL_PATH)
+    shipped = REF.compute_reference(windows, frames=30, source="shipped test")
+    REF.save_reference(REF.reference_path(tmp_path / "model.msgpack"), shipped)
+    ref, where = REF.reference_for(tmp_path / "model.msgpack", model, 30, data_dir=str(tmp_path / "absent"))
+    assert "shipped" in where and float(ref["data_mean_jerk"]) == float(shipped["data_mean_jerk"])
+    with pytest.raises(ValueError, match="30-frame windows, the clips have 20"):
+        REF.reference_for(tmp_path / "model.msgpack", model, 20, data_dir=str(tmp_path / "absent"))

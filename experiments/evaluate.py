@@ -178,6 +178,7 @@ def reference_notes(ref: dict, where: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(EvaluateConfig, argv, description=__doc__)
+    sharding.maybe_initialize_distributed()  # before anything else touches the devices
     t_start = time.time()
     model = pretrained.load_model(config.model)
     net = model.net()

@@ -18,7 +18,6 @@ sharding-aware types throughout.
 from __future__ import annotations
 
 import dataclasses
-
 import os
 from typing import Any
 
@@ -35,6 +34,9 @@ PROCESS_ID_VARS = ("JAX_PROCESS_ID", "PROCESS_ID")
 # 1: call jax.distributed.initialize() with JAX's own cluster detection (Cloud TPU pod slices,
 # Kubernetes jobs, ...); 0: never detect a launcher (independent single-process srun tasks).
 REQUEST_VAR = "MCIA_DISTRIBUTED"
+# Seconds after which a silent process counts as dead (heartbeats) and a process that stopped
+# waits no longer for the others (shutdown): past it the run ends with JAX's error, not a hang.
+PEER_TIMEOUT_VAR, PEER_TIMEOUT_DEFAULT_S = "MCIA_PEER_TIMEOUT", 100
 # Cluster launchers JAX detects by itself; they start distributed JAX only with more than one task.
 SLURM_VARS = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
 OMPI_VARS = ("OMPI_MCA_orte_hnp_uri", "OMPI_COMM_WORLD_SIZE", "OMPI_COMM_WORLD_RANK")
@@ -118,17 +120,26 @@ def maybe_initialize_distributed(environ=None) -> dict | None:
       ``OMPI_COMM_WORLD_SIZE > 1`` (``mpirun``).
 
     A half-set configuration raises ValueError (see :func:`distributed_settings`) rather than
-    running as a single process by mistake. Already initialised: nothing to do. -> the settings
-    used (None when single-process).
+    running as a single process by mistake (JAX raises RuntimeError when its backend is already
+    up: too late to start). ``MCIA_PEER_TIMEOUT`` (seconds, default 100): a peer silent that long
+    counts as dead, and a process that stopped (finished, or an error) waits that long for the
+    others at shutdown; either way the run then ends with JAX's error instead of hanging.
+    Already initialised: nothing to do. -> the settings used (None when single-process).
     """
+    environ = os.environ if environ is None else environ
     settings = distributed_settings(environ)
     if settings is None or jax.distributed.is_initialized():
         return settings
-    if settings["method"] == "explicit":
-        jax.distributed.initialize(settings["coordinator_address"], settings["num_processes"],
-                                   settings["process_id"])
-    else:
-        jax.distributed.initialize()
+    timeout = _int_var((PEER_TIMEOUT_VAR, environ.get(PEER_TIMEOUT_VAR) or str(PEER_TIMEOUT_DEFAULT_S)))
+    if timeout < 1:
+        raise ValueError(f"environment variable {PEER_TIMEOUT_VAR}={timeout}: expected seconds >= 1")
+    explicit = settings["method"] == "explicit"
+    # JAX's shutdown default (300 s) would keep a process that failed alone waiting at the exit
+    # barrier while the others wait in a collective for it.
+    jax.distributed.initialize(settings["coordinator_address"] if explicit else None,
+                               settings["num_processes"] if explicit else None,
+                               settings["process_id"] if explicit else None, heartbeat_timeout_seconds=timeout,
+                               shutdown_timeout_seconds=timeout)
     return settings
 
 

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mcia import representation as rep
 from mcia.data.skeleton import BONES, FOOT_JOINTS
@@ -42,8 +43,9 @@ class LossTerms(NamedTuple):
     relative_facing: jax.Array
 
 
-_CHILD = jnp.array([c for c, _ in BONES])
-_PARENT = jnp.array([p for _, p in BONES])
+# NumPy, not jnp: nothing may touch JAX's backend at import (jax.distributed starts first).
+_CHILD = np.array([c for c, _ in BONES])
+_PARENT = np.array([p for _, p in BONES])
 
 
 def cross_distance_map(positions: jax.Array) -> jax.Array:

@@ -17,11 +17,12 @@ import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mcia.interaction import groups as G
 from mcia.interaction.env import Observation
 
-_PAIRS = jnp.asarray(G.BLOCKS[:6])  # [6, 2]
+_PAIRS = np.asarray(G.BLOCKS[:6])  # [6, 2]; NumPy: no backend at import (jax.distributed starts first)
 
 
 @dataclasses.dataclass(frozen=True)

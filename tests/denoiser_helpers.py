@@ -15,3 +15,18 @@ def random_denoiser_params(config: DenoiserConfig, frames: int, seed: int = 0):
         jnp.zeros((1,), jnp.int32), deterministic=True))
     rng = np.random.default_rng(seed)
     return jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0.0, 0.1, s.shape), jnp.float32), shapes)
+
+
+def held_out_duets(tmp, source):
+    """A small duet folder of links into ``source``: one training pair (trial 10) and the two
+    default held-out pairs (05, 12). -> the folder."""
+    import os
+    from pathlib import Path
+
+    duets = Path(tmp) / "duets"
+    duets.mkdir()
+    for trial in ("05", "10", "12"):
+        for subject in ("60", "61"):
+            os.symlink(Path(source) / f"{subject}_{trial}_scaled.bvh", duets / f"{subject}_{trial}_scaled.bvh")
+    return duets
+

@@ -7,16 +7,15 @@ import base64
 import json
 import re
 import shutil
-import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from denoiser_helpers import random_denoiser_params
+from test_gltf import blender_read
 from experiments import generate
 from mcia import representation as rep
-from mcia.data import blender_import, gltf
+from mcia.data import gltf
 from mcia.data.skeleton import NUM_JOINTS, SMPL_JOINT_NAMES
 from mcia.diffusion import pretrained
 from mcia.diffusion.denoiser import DenoiserConfig
@@ -61,40 +60,14 @@ def test_scene_files(scene_dir):
     assert data["partners"] == partner.tolist()
 
 
-PROBE = r"""
-import json, sys
-import bpy
-args = sys.argv[sys.argv.index("--") + 1:]
-sys.path.insert(0, args[0])
-import blender_import
-bpy.ops.wm.read_factory_settings(use_empty=True)
-blender_import.import_scene(args[1])
-scene = bpy.context.scene
-arms = sorted((o for o in scene.objects if o.type == "ARMATURE"), key=lambda o: o.name)
-out = {"armatures": len(arms), "fps": scene.render.fps / scene.render.fps_base,
-       "range": [scene.frame_start, scene.frame_end], "heads": {}}
-for f in json.loads(args[3]):
-    scene.frame_set(f)
-    out["heads"][str(f)] = [{b.name: list(o.matrix_world @ b.head) for b in o.pose.bones} for o in arms]
-json.dump(out, open(args[2], "w"))
-"""
-
-
 @pytest.mark.skipif(shutil.which("blender") is None, reason="blender not installed (CI installs it)")
 def test_blender_reads_the_generated_scene_like_scene_npz(scene_dir, tmp_path):
     with np.load(scene_dir / "scene.npz") as z:
         positions = z["positions"]
     frames = [0, positions.shape[1] // 2 + 3, positions.shape[1] - 1]
-    (tmp_path / "probe.py").write_text(PROBE)
-    result = tmp_path / "result.json"
-    proc = subprocess.run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python",
-                           str(tmp_path / "probe.py"), "--", str(Path(blender_import.__file__).parent),
-                           str(scene_dir / "scene.glb"), str(result), json.dumps(frames)],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0 and result.is_file(), proc.stdout[-2000:] + proc.stderr[-2000:]
-    out = json.loads(result.read_text())
-    assert out["armatures"] == 4 and out["fps"] == pytest.approx(30.0)
-    assert out["range"] == [0, positions.shape[1] - 1]
+    out = blender_read(scene_dir / "scene.glb", frames, tmp_path)
+    assert len(out["armatures"]) == 4 and out["fps"] == pytest.approx(30.0)
+    assert [out["frame_start"], out["frame_end"]] == [0, positions.shape[1] - 1]
     for f in frames:
         for c in range(4):
             got = np.array([out["heads"][str(f)][c][name] for name in SMPL_JOINT_NAMES])

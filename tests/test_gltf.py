@@ -185,6 +185,19 @@ json.dump(out, open(args[2], "w"))
 """
 
 
+def blender_read(glb: Path, frames: list[int], tmp_path: Path) -> dict:
+    """Import ``glb`` in headless Blender (mcia.data.blender_import) and read back its armatures,
+    rate, frame range, markers and every joint's world position at ``frames``."""
+    probe = tmp_path / "probe.py"
+    probe.write_text(BLENDER_PROBE)
+    result = tmp_path / "result.json"
+    proc = subprocess.run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python", str(probe),
+                           "--", str(Path(blender_import.__file__).parent), str(glb), str(result), json.dumps(frames)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and result.is_file(), proc.stdout[-2000:] + proc.stderr[-2000:]
+    return json.loads(result.read_text())
+
+
 @pytest.mark.skipif(shutil.which("blender") is None, reason="blender not installed (CI installs it)")
 def test_blender_imports_the_scene(tmp_path):
     """Headless Blender: armature count, frame range, fps, markers and joint world positions to 1 cm."""
@@ -192,15 +205,8 @@ def test_blender_imports_the_scene(tmp_path):
     partners = np.array([[1, 0, -1], [2, -1, 0], [-1, 2, 1]])
     glb = tmp_path / "scene.glb"
     gltf.write_scene_glb(glb, positions, local[:, :, 1:], partners=partners, frames_per_clip=15, fps=30)
-    probe = tmp_path / "probe.py"
-    probe.write_text(BLENDER_PROBE)
-    result = tmp_path / "result.json"
     frames = [0, 22, 44]
-    proc = subprocess.run(["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python", str(probe),
-                           "--", str(Path(blender_import.__file__).parent), str(glb), str(result), json.dumps(frames)],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0 and result.is_file(), proc.stdout[-2000:] + proc.stderr[-2000:]
-    out = json.loads(result.read_text())
+    out = blender_read(glb, frames, tmp_path)
     assert out["armatures"] == ["char_00", "char_01", "char_02"]
     assert out["fps"] == pytest.approx(30.0)
     assert (out["frame_start"], out["frame_end"]) == (0, 44)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -134,13 +133,10 @@ def test_bad_shapes_are_clear_errors():
 @pytest.mark.skipif(not DUETS.is_dir(), reason="../shared/data/cmu_duets not present")
 def test_sample_quality_end_to_end(tmp_path):
     from experiments import sample_quality
+    from denoiser_helpers import held_out_duets
     from test_pretrained import train_tiny
 
-    duets = tmp_path / "duets"
-    duets.mkdir()
-    for trial in ("05", "10", "12"):  # one training pair, the two default held-out pairs
-        for subject in ("60", "61"):
-            os.symlink(DUETS / f"{subject}_{trial}_scaled.bvh", duets / f"{subject}_{trial}_scaled.bvh")
+    duets = held_out_duets(tmp_path, DUETS)
     model = train_tiny(tmp_path / "run", window=16)
     out = tmp_path / "quality"
     result = sample_quality.main([

@@ -233,21 +233,9 @@ def _smooth(track: np.ndarray, window: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- animation
 
 
-def animate(
-    positions,
-    path,
-    fps: int = 30,
-    colors=None,
-    groups=None,
-    title: str | None = None,
-    max_frames: int | None = None,
-    dpi: int = 80,
-    stride: int = 1,
-    follow: bool = True,
-    azim: float = 30.0,
-    elev: float = 20.0,
-    size: float = 6.0,
-) -> Path:
+def animate(positions, path, fps: int = 30, colors=None, groups=None, title: str | None = None,
+            max_frames: int | None = None, dpi: int = 80, stride: int = 1, follow: bool = True,
+            azim: float = 30.0, elev: float = 20.0, size: float = 6.0) -> Path:
     """Stick-figure animation of ``positions [N, F, 22, 3]`` over a floor grid; returns the file.
 
     Colours: one per character (``colors [N, 3]`` or the palette), or with ``groups [F, N]`` one
@@ -262,43 +250,15 @@ def animate(
     """
     positions = _check_positions(positions)
     characters, frames = positions.shape[:2]
-    if groups is not None:
-        rgba = partner_colors(_check_groups(groups, frames, characters))
-    elif colors is not None:
-        rgba = np.broadcast_to(
-            np.concatenate([_check_colors(colors, characters), np.ones((characters, 1))], 1),
-            (frames, characters, 4),
-        )
-    else:
-        rgba = np.broadcast_to(
-            np.concatenate([PALETTE[np.arange(characters) % len(PALETTE)], np.ones((characters, 1))], 1),
-            (frames, characters, 4),
-        )
+    rgba = _character_colors(characters, frames, colors, groups)
     if stride < 1 or fps <= 0 or (max_frames is not None and max_frames < 1):
         raise ValueError(f"need stride >= 1, fps > 0, max_frames >= 1; got {stride}, {fps}, {max_frames}")
     shown = np.arange(0, frames if max_frames is None else min(frames, max_frames), stride)
     positions, rgba = positions[:, shown], rgba[shown]
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".mp4" and shutil.which("ffmpeg") is None:
-        warnings.warn(f"ffmpeg not found; writing {path.with_suffix('.gif')} instead of {path}")
-        path = path.with_suffix(".gif")
-    elif path.suffix.lower() not in (".gif", ".mp4"):
-        raise ValueError(f"animation path must end in .gif or .mp4, got {path}")
-
+    path = _animation_path(path)
     floor = float(positions[..., 1].min())
     screen, depth = project(positions, azim, elev)  # [N, T, 22, 2], [N, T, 22]
-    per_frame_lo = screen.min(axis=(0, 2))  # [T, 2]
-    per_frame_hi = screen.max(axis=(0, 2))
-    margin = 0.4
-    if follow:
-        half = (per_frame_hi - per_frame_lo).max(0) / 2 + margin
-        centre = _smooth((per_frame_lo + per_frame_hi) / 2, max(1, int(round(fps / stride))))
-    else:
-        lo, hi = per_frame_lo.min(0), per_frame_hi.max(0)
-        half = (hi - lo) / 2 + margin
-        centre = np.broadcast_to((lo + hi) / 2, per_frame_lo.shape)
+    centre, half = _camera_window(screen, follow, max(1, int(round(fps / stride))))
     fig, ax = _frameless_axes(_figure_size(2 * half[0], 2 * half[1], size), dpi)
     ax.add_collection(
         LineCollection(_floor_segments(positions, floor, azim, elev), colors="0.82", linewidths=0.6, zorder=0)
@@ -322,28 +282,63 @@ def animate(
         ax.set_ylim(centre[t, 1] - half[1], centre[t, 1] + half[1])
         clock.set_text(f"{shown[t] / fps:5.2f} s")
 
-    if path.suffix.lower() == ".mp4":
-        writer = animation.FFMpegWriter(fps=fps / stride)
-        with writer.saving(fig, str(path), dpi):
-            for t in range(len(shown)):
-                draw(t)
-                writer.grab_frame()
-    else:
-        palette = _gif_palette(np.unique(rgba[..., :3].reshape(-1, 3), axis=0))
-        images = []
-        for t in range(len(shown)):
-            draw(t)
-            fig.canvas.draw()
-            frame = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
-            images.append(
-                frame.quantize(palette=palette, dither=Image.Dither.NONE) if palette is not None else frame
-            )
-        # GIF times are centiseconds: round the clock, not each frame, so 30 fps stays 30 fps.
-        clock_cs = np.round(np.arange(len(images) + 1) * 100 * stride / fps)
-        durations = (10 * np.maximum(np.diff(clock_cs), 1)).astype(int).tolist()
-        images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0)
+    _write_animation(fig, draw, len(shown), path, fps / stride, dpi, rgba)
     plt.close(fig)
     return path
+
+
+def _character_colors(characters: int, frames: int, colors=None, groups=None) -> np.ndarray:
+    """``[F, N, 4]`` RGBA per frame and character: by current pair (``groups [F, N]``), the
+    given ``colors [N, 3]``, or the palette."""
+    if groups is not None:
+        return partner_colors(_check_groups(groups, frames, characters))
+    rgb = _check_colors(colors, characters) if colors is not None else PALETTE[np.arange(characters) % len(PALETTE)]
+    return np.broadcast_to(np.concatenate([rgb, np.ones((characters, 1))], 1), (frames, characters, 4))
+
+
+def _animation_path(path) -> Path:
+    """The file an animation goes to (a GIF beside a requested MP4 when ffmpeg is missing)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".mp4" and shutil.which("ffmpeg") is None:
+        warnings.warn(f"ffmpeg not found; writing {path.with_suffix('.gif')} instead of {path}")
+        return path.with_suffix(".gif")
+    if path.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"animation path must end in .gif or .mp4, got {path}")
+    return path
+
+
+def _camera_window(screen: np.ndarray, follow: bool, smooth_frames: int, margin: float = 0.4):
+    """Per-frame view centre ``[T, 2]`` and half size ``[2]`` of projected ``screen [N, T, 22, 2]``:
+    a fixed-size window following the smoothed centre, or one framing the whole sequence."""
+    lo, hi = screen.min(axis=(0, 2)), screen.max(axis=(0, 2))  # [T, 2]
+    if follow:
+        return _smooth((lo + hi) / 2, smooth_frames), (hi - lo).max(0) / 2 + margin
+    a, b = lo.min(0), hi.max(0)
+    return np.broadcast_to((a + b) / 2, lo.shape), (b - a) / 2 + margin
+
+
+def _write_animation(fig, draw, frames: int, path: Path, fps: float, dpi: int, rgba: np.ndarray) -> None:
+    """Render ``draw(t)`` for each frame into ``path``: MP4 through ffmpeg, else a GIF quantised to
+    the characters' colours."""
+    if path.suffix.lower() == ".mp4":
+        writer = animation.FFMpegWriter(fps=fps)
+        with writer.saving(fig, str(path), dpi):
+            for t in range(frames):
+                draw(t)
+                writer.grab_frame()
+        return
+    palette = _gif_palette(np.unique(rgba[..., :3].reshape(-1, 3), axis=0))
+    images = []
+    for t in range(frames):
+        draw(t)
+        fig.canvas.draw()
+        frame = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+        images.append(frame.quantize(palette=palette, dither=Image.Dither.NONE) if palette is not None else frame)
+    # GIF times are centiseconds: round the clock, not each frame, so 30 fps stays 30 fps.
+    clock_cs = np.round(np.arange(len(images) + 1) * 100 / fps)
+    durations = (10 * np.maximum(np.diff(clock_cs), 1)).astype(int).tolist()
+    images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0)
 
 
 # ----------------------------------------------------------------------------- key frames
@@ -356,20 +351,29 @@ def _transition_characters(groups: np.ndarray, first: int, last: int) -> np.ndar
     return np.any(same != same[:1], axis=(0, 2))
 
 
-def keyframe_figure(
-    positions,
-    path,
-    frames: Sequence[int],
-    highlight=None,
-    colors=None,
-    groups=None,
-    title: str | None = None,
-    dpi: int = 120,
-    azim: float = 30.0,
-    elev: float = 20.0,
-    size: float = 8.0,
-    min_saturation: float = 0.2,
-) -> Path:
+def _highlighted(characters: int, total: int, frames: np.ndarray, highlight=None, groups=None) -> np.ndarray:
+    """``[N]`` bool: the characters a key-frame figure colours (see :func:`keyframe_figure`)."""
+    if highlight is not None:
+        highlight = np.asarray(highlight)
+        if highlight.dtype == bool:
+            if highlight.shape != (characters,):
+                raise ValueError(f"highlight mask must have shape [{characters}], got {highlight.shape}")
+            return highlight
+        if highlight.size and (highlight.min() < 0 or highlight.max() >= characters):
+            raise ValueError(f"highlight indices must lie in [0, {characters}), got {highlight.tolist()}")
+        mask = np.zeros(characters, bool)
+        mask[highlight.astype(int).ravel()] = True
+        return mask
+    if groups is not None:
+        mask = _transition_characters(_check_groups(groups, total, characters), int(frames.min()), int(frames.max()))
+        if mask.any():
+            return mask
+    return np.ones(characters, bool)
+
+
+def keyframe_figure(positions, path, frames: Sequence[int], highlight=None, colors=None, groups=None,
+                    title: str | None = None, dpi: int = 120, azim: float = 30.0, elev: float = 20.0,
+                    size: float = 8.0, min_saturation: float = 0.2) -> Path:
     """The paper's key-frame picture (Fig. 1, 7-10): poses at ``frames`` overlaid in one PNG.
 
     Earlier frames are drawn lighter (mixed towards white, from ``min_saturation`` to full
@@ -386,24 +390,7 @@ def keyframe_figure(
         raise ValueError(f"frames must be a non-empty sequence of frame indices, got {frames!r}")
     if frames.min() < 0 or frames.max() >= total:
         raise ValueError(f"frames must lie in [0, {total}), got {frames.tolist()}")
-    if highlight is not None:
-        highlight = np.asarray(highlight)
-        if highlight.dtype == bool:
-            if highlight.shape != (characters,):
-                raise ValueError(f"highlight mask must have shape [{characters}], got {highlight.shape}")
-            mask = highlight
-        else:
-            if highlight.size and (highlight.min() < 0 or highlight.max() >= characters):
-                raise ValueError(f"highlight indices must lie in [0, {characters}), got {highlight.tolist()}")
-            mask = np.zeros(characters, bool)
-            mask[highlight.astype(int).ravel()] = True
-    elif groups is not None:
-        groups = _check_groups(groups, total, characters)
-        mask = _transition_characters(groups, int(frames.min()), int(frames.max()))
-        if not mask.any():
-            mask = np.ones(characters, bool)
-    else:
-        mask = np.ones(characters, bool)
+    mask = _highlighted(characters, total, frames, highlight, groups)
     if colors is not None:
         base = _check_colors(colors, characters)
     else:

@@ -130,7 +130,6 @@ def adding_figure(episode, out: Path) -> Path:
     t, c, w = pos.shape[:3]
     final = real[-1] > 0
     world = np.moveaxis(pos, 1, 0).reshape(c, t * w, 22, 3)[final]
-    groups = viz.partner_groups(partner[:, final], w)
     joined = np.nonzero(final & (real[1] > 0) & ~(real[0] > 0))[0]
     seam = w  # the first newcomers appear in clip 1
     frames = [seam, seam + 8, seam + 16, seam + 24, seam + 36, seam + 48]

@@ -159,10 +159,6 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
     r_clip = jnp.broadcast_to((real > 0).astype(jnp.float32), (t, c))  # [T, C]
     r_frame = jnp.repeat(r_clip, w, axis=0).T  # [C, F]
     curve = mm.jerk_curve(world)  # [C, F - 3]
-    seams = jnp.arange(1, t) * w  # [T - 1]
-    windows = seam_windows(curve, seams, half)  # [T - 1, C, 2h+1]
-    weight = r_clip[1:] * r_clip[:-1]  # [T - 1, C]
-    changed = (partner[1:] != partner[:-1]).astype(jnp.float32) * weight
     d, is_partner, pair_w = sm.distance_samples(world, frame_partner, r_frame.T)  # [C, C, F] each
     other_w = pair_w * (1.0 - is_partner)
     bins = jnp.linspace(0.0, HIST_MAX_M, HIST_BINS + 1)
@@ -171,41 +167,55 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
     skate = mm.foot_skating(world)  # [C] over all frames; weighted by real frames below
     in_all = (frames_real > 0).astype(jnp.float32)
     jerk_real = jnp.sum(jnp.pad(curve, ((0, 0), (0, 3))) * r_frame, axis=1) / jnp.maximum(frames_real, 1.0)
-    raw_windows = seam_windows(mm.jerk_curve(clip_major(raw_positions)), seams, half)
-    jump, offset = seam_steps(positions, raw_positions)
     partnered = pair_w * is_partner
     tenure, distinct = partner_tenure(partner, r_clip)
     pfc = R.physical_foot_contact(positions)  # [T, C]
-    depths = CT.scene_contact(world, frame_partner, r_frame.T, radii)
-    contact_share, contact_depth = CT.contact_summary(depths.non_partner, depths.non_partner_weight)
-    partner_share, partner_depth = CT.contact_summary(depths.partner, depths.partner_weight)
     moments = window_moments(positions, partner, r_clip)
     real_mean = lambda x: jnp.sum(x * in_all) / jnp.maximum(jnp.sum(in_all), 1.0)  # noqa: E731
     return EpisodeMetrics(
         hip_distance=sm.hip_distance(world, r_frame.T),
         close_share=sm.non_partner_close_share(world, frame_partner, r_frame.T),
         foot_skating=jnp.sum(skate * in_all) / jnp.maximum(jnp.sum(in_all), 1.0),
-        jerk_sum=jnp.einsum("sc,sck->k", weight, windows),
-        jerk_count=jnp.sum(weight),
-        regroup_jerk_sum=jnp.einsum("sc,sck->k", changed, windows),
-        regroup_count=jnp.sum(changed),
+        **_seam_metrics(curve, positions, raw_positions, partner, r_clip, half),
         mean_jerk=jnp.sum(jerk_real * in_all) / jnp.maximum(jnp.sum(in_all), 1.0),
         hist_partner=hist(pair_w * is_partner),
         hist_other=hist(other_w),
         new_pairs=sm.new_pairs(partner, r_clip[-1]).astype(jnp.float32),
-        raw_jerk_sum=jnp.einsum("sc,sck->k", weight, raw_windows),
-        seam_jump=jnp.sum(weight * jump),
-        blend_offset=jnp.sum(weight * offset),
         partner_hip_distance=jnp.sum(d * partnered) / jnp.maximum(jnp.sum(partnered), 1.0),
         partner_tenure=real_mean(tenure),
         distinct_partners=real_mean(distinct),
         pfc=jnp.sum(pfc * r_clip) / jnp.maximum(jnp.sum(r_clip), 1.0),
-        contact_share=contact_share,
-        contact_depth=contact_depth,
-        partner_contact_share=partner_share,
-        partner_contact_depth=partner_depth,
+        **_contact_metrics(world, frame_partner, r_frame.T, radii),
         **moments,
     )
+
+
+def _seam_metrics(curve: jax.Array, positions: jax.Array, raw_positions: jax.Array, partner: jax.Array,
+                  r_clip: jax.Array, half: int) -> dict:
+    """The seam fields of :class:`EpisodeMetrics`: seam-centred jerk sums of the output (``curve
+    [C, F - 3]``) and of the un-blended motion, over all seams and over re-grouping seams, and the
+    raw pelvis jump and blend offset summed over transitions. positions ``[T, C, w, 22, 3]``."""
+    t, _, w = positions.shape[:3]
+    seams = jnp.arange(1, t) * w  # [T - 1]
+    windows = seam_windows(curve, seams, half)  # [T - 1, C, 2h+1]
+    raw_windows = seam_windows(mm.jerk_curve(clip_major(raw_positions)), seams, half)
+    weight = r_clip[1:] * r_clip[:-1]  # [T - 1, C] a seam counts for a character real on both sides
+    changed = (partner[1:] != partner[:-1]).astype(jnp.float32) * weight
+    jump, offset = seam_steps(positions, raw_positions)
+    return {"jerk_sum": jnp.einsum("sc,sck->k", weight, windows), "jerk_count": jnp.sum(weight),
+            "regroup_jerk_sum": jnp.einsum("sc,sck->k", changed, windows), "regroup_count": jnp.sum(changed),
+            "raw_jerk_sum": jnp.einsum("sc,sck->k", weight, raw_windows), "seam_jump": jnp.sum(weight * jump),
+            "blend_offset": jnp.sum(weight * offset)}
+
+
+def _contact_metrics(world: jax.Array, frame_partner: jax.Array, real: jax.Array, radii: jax.Array) -> dict:
+    """The capsule-contact fields of :class:`EpisodeMetrics` for ``world [C, F, 22, 3]``,
+    per-frame partners ``[F, C]`` and realness ``[F, C]``."""
+    depths = CT.scene_contact(world, frame_partner, real, radii)
+    share, depth = CT.contact_summary(depths.non_partner, depths.non_partner_weight)
+    partner_share, partner_depth = CT.contact_summary(depths.partner, depths.partner_weight)
+    return {"contact_share": share, "contact_depth": depth, "partner_contact_share": partner_share,
+            "partner_contact_depth": partner_depth}
 
 
 class Episode(NamedTuple):

@@ -14,8 +14,6 @@ from typing import Literal
 
 import jax
 
-from mcia.data.dataset import prepare
-from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import episodes as EV
 from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig
@@ -55,17 +53,6 @@ def policy_for(method: str, planner: str):
     if method != "Ours":
         raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
     return policy_by_name(planner)
-
-
-def data_jerk_for(model, data_dir: str, cache_dir: str) -> tuple[float, str]:
-    """The data's mean jerk from the model's own held-out windows (its training data unless
-    ``data_dir`` names another source). -> (mean jerk, source directory)."""
-    data = train_config_from_meta(model.meta.get("train_config", {})).data
-    data = dataclasses.replace(data, bvh_dir=data_dir or data.bvh_dir, cache=cache_dir,
-                               test_trials=tuple(model.meta.get("data", {}).get("test_pairs", ())))
-    dataset, _, _ = prepare(data)
-    windows, valid = (dataset.test, dataset.test_valid) if len(dataset.test) else (dataset.train, dataset.train_valid)
-    return EV.data_mean_jerk(windows, valid), data.bvh_dir
 
 
 def run_method(net, method: str, characters: int, clips: int, space: SpaceConfig, spacing: float, policy, keys,

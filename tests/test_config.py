@@ -133,3 +133,24 @@ def test_metadata_of_earlier_releases_reads_into_the_nested_config():
     assert train_config_from_meta(dataclasses.asdict(config)) == config
     assert cli.command_flags(config) == ["--data duets", "--cache cache", "--window 32", "--width 128",
                                          "--train-steps 1200"]
+
+
+def test_the_jax_floor_is_what_the_dependencies_need():
+    """pyproject's jax floor is at least every installed dependency's own jax floor (it was run:
+    the suite's config, sampler and sharding tests pass on jax 0.10.0)."""
+    import re
+    import tomllib
+    from importlib import metadata
+    from pathlib import Path
+
+    deps = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    floor = next(re.match(r"jax>=([0-9.]+)", d).group(1) for d in deps["dependencies"] if d.startswith("jax>="))
+    as_tuple = lambda v: tuple(int(x) for x in v.split("."))  # noqa: E731
+    for package in ("flax", "chex", "optax", "distrax", "gymnax"):
+        for requirement in metadata.requires(package) or []:
+            m = re.match(r"jax\s*(?:\(|)?\s*[^;]*?>=\s*([0-9.]+)", requirement)
+            if m and requirement.startswith("jax") and "extra ==" not in requirement and "3.14" not in requirement:
+                assert as_tuple(floor) >= as_tuple(m.group(1)), (package, requirement, floor)
+    from jax.sharding import AxisType  # what mcia.sharding needs
+
+    assert AxisType.Auto is not None

@@ -50,14 +50,22 @@ def median_skeletons(positions: np.ndarray) -> np.ndarray:
     return np.median(lengths.transpose(1, 0, 2, 3).reshape(2, -1, lengths.shape[-1]), axis=1)
 
 
+def model_dataset(meta: dict, data: str = "", cache: str = "data"):
+    """The :class:`~mcia.data.dataset.DatasetConfig` of a model's own split (from its metadata:
+    window, stride, classes, held-out pairs or sets), its source replaced by ``data`` when given
+    and its cache by ``cache``."""
+    config = train_config_from_meta(meta.get("train_config", {})).data
+    return dataclasses.replace(config, bvh_dir=data or config.bvh_dir, cache=cache,
+                               test_trials=tuple(meta.get("data", {}).get("test_pairs", ())))
+
+
 def held_out_windows(meta: dict, data: str = "", cache: str = "data") -> tuple[np.ndarray, dict]:
     """The complete held-out test windows ``[M, 2, W, 262]`` of a model's own split (its data
     directory unless ``data`` names another, window, stride, classes, held-out pairs or sets),
     from the dataset cache ``cache``; windows padded past a short sequence's end are left out.
     Returns the windows and a summary (cache file, data directory, held-out pairs, count)."""
-    test_pairs = tuple(meta.get("data", {}).get("test_pairs", ()))
-    config = train_config_from_meta(meta.get("train_config", {})).data
-    config = dataclasses.replace(config, bvh_dir=data or config.bvh_dir, cache=cache, test_trials=test_pairs)
+    config = model_dataset(meta, data, cache)
+    test_pairs = config.test_trials
     dataset, path, _ = prepare(config)
     test = dataset.test
     if dataset.test_valid is not None and len(test):
@@ -68,4 +76,4 @@ def held_out_windows(meta: dict, data: str = "", cache: str = "data") -> tuple[n
                   "test_windows": len(test)}
 
 
-__all__ = ["held_out_windows", "median_skeletons", "window_metrics"]
+__all__ = ["held_out_windows", "median_skeletons", "model_dataset", "window_metrics"]

@@ -11,7 +11,6 @@ shipped file with a recomputation when the data is present.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -136,11 +135,9 @@ def held_out_windows(model, data_dir: str = "", cache_dir: str = "data"):
     """A model's held-out windows ``([M, 2, W, 262], valid [M, W], source dir)`` (its training
     windows when it has no held-out pairs), or None when the source data is absent."""
     from mcia.data.dataset import prepare
-    from mcia.diffusion.train import train_config_from_meta
+    from mcia.evaluation.held_out import model_dataset
 
-    data = train_config_from_meta(model.meta.get("train_config", {})).data
-    data = dataclasses.replace(data, bvh_dir=data_dir or data.bvh_dir, cache=cache_dir,
-                               test_trials=tuple(model.meta.get("data", {}).get("test_pairs", ())))
+    data = model_dataset(model.meta, data_dir, cache_dir)
     if not Path(data.bvh_dir).is_dir():
         return None
     dataset, _, _ = prepare(data)

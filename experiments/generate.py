@@ -9,7 +9,8 @@ in a browser), ``partners.json`` (per clip: frames and who dances with whom), on
 character, an animation (``--video gif|mp4|none``) with each current pair in its own colour, a
 key-frame figure of a transition, and prints, last, one JSON line with
 ``characters``, ``frames``, ``hip_distance_m``, ``non_partner_close_share``, ``transitions``
-(pairs formed that did not dance together in the clip before) and ``seconds``.
+(pairs formed that did not dance together in the clip before), ``distinct_partners_mean`` (over
+the characters, how many different partners each had over the whole scene) and ``seconds``.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ class GenerateConfig:
     out: str = "out/generate"  # output directory
     spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
     facing: Literal["random", "centre", "same"] = "random"  # how the pairs face at the start
+    reform_every: int = SC.REFORM_EVERY  # re-form the planning units by distance every this many clips (0: never)
     space: SpaceConfig = SpaceConfig()
     video: Literal["gif", "mp4", "none"] = "gif"  # animation format (none: no animation)
     bvh: bool = True  # one BVH file per character
@@ -59,6 +61,8 @@ class GenerateConfig:
             raise ValueError(f"--characters must be at least 2, got {self.characters}")
         if self.clips < 1:
             raise ValueError(f"--clips must be at least 1, got {self.clips}")
+        if self.reform_every < 0:
+            raise ValueError(f"--reform-every must be at least 0 (0: never), got {self.reform_every}")
 
 
 def check_outputs(config: GenerateConfig) -> None:
@@ -76,6 +80,12 @@ def check_outputs(config: GenerateConfig) -> None:
 def model_rotations(model) -> bool:
     """Whether the model was trained on real rotations (SBU has none: its rotation outputs mean nothing)."""
     return model.meta.get("data", {}).get("valid_features", rep.FEATURE_DIM) >= rep.FEATURE_DIM
+
+
+def distinct_partners(partner: np.ndarray) -> np.ndarray:
+    """How many different partners each character had. partner ``[T, N]`` (-1 single) -> ``[N]``."""
+    partner = np.asarray(partner)
+    return np.array([len(np.unique(col[col >= 0])) for col in partner.T], np.int64)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -96,7 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
     clips = [first]
     if config.clips > 1:
         roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space,
-                                                  progress=lambda i: bar.update(1)))
+                                                  progress=lambda i: bar.update(1),
+                                                  reform_every=config.reform_every))
         scene, rest = roll(net, k_roll, scene)
         jax.block_until_ready(rest)
         clips.append(rest)
@@ -119,6 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
         "non_partner_close_share": float(sm.non_partner_close_share(jnp.asarray(world), jnp.asarray(frame_partner),
                                                                      jnp.ones(n))),
         "transitions": int(sm.new_pairs(jnp.asarray(partner), jnp.ones(n))),
+        "distinct_partners_mean": round(float(distinct_partners(partner).mean()), 3),
         "seconds": round(seconds, 2),
     }
     out = Path(config.out)

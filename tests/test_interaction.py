@@ -498,15 +498,21 @@ def test_seam_jerk_energy_hand_made():
 
 def test_form_units_greedy_hand_made():
     # Two clusters; slot 7 imaginary. Greedy: first unplaced real character + its 3 nearest.
+    form = jax.jit(SC.form_units)
     hips = np.array([[0, 0], [10, 0], [10.5, 0], [0.3, 0], [11, 0], [0.1, 0], [5, 0], [0, 0]], np.float32)
     real = np.array([1, 1, 1, 1, 1, 1, 1, 0])
-    np.testing.assert_array_equal(SC.form_units(hips, real), [[0, 5, 3, 6], [1, 2, 4, 7]])
+    np.testing.assert_array_equal(form(hips, real, -np.ones(8, np.int32)), [[0, 5, 3, 6], [1, 2, 4, 7]])
     real = np.array([1, 0, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0])
     hips12 = np.zeros((12, 2), np.float32)
     hips12[[0, 3, 4, 5], 0] = [0, 1, 9, 2]
-    np.testing.assert_array_equal(SC.form_units(hips12, real), [[0, 3, 5, 4], [1, 2, 6, 7], [8, 9, 10, 11]])
+    np.testing.assert_array_equal(form(hips12, real, -np.ones(12, np.int32)),
+                                  [[0, 3, 5, 4], [1, 2, 6, 7], [8, 9, 10, 11]])
+    # With 0 and 4 partners the pair is one atom (centre x 4.5): 5 (x 2) is then nearer than 3 (x 1).
+    partner = -np.ones(12, np.int32)
+    partner[[0, 4]] = [4, 0]
+    np.testing.assert_array_equal(form(hips12, real, partner), [[0, 4, 5, 3], [1, 2, 6, 7], [8, 9, 10, 11]])
     with pytest.raises(ValueError, match="multiple of 4"):
-        SC.form_units(np.zeros((6, 2)), np.ones(6))
+        SC.form_units(jnp.zeros((6, 2)), jnp.ones(6), -jnp.ones(6, jnp.int32))
 
 
 @variants

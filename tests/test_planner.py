@@ -562,7 +562,8 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
     config = dataclasses.replace(CFG, sampler=SamplerConfig(num_steps=1))
     scene, _ = jax.jit(SC.start_scene, static_argnums=(2, 3))(net, jax.random.PRNGKey(1), 8, config)
     assert scene.units.shape == (2, 4)
-    scene2, clips = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 2, policy, config))(
+    # Units kept (reform_every=0), so the characters' memory reads back as the actions taken.
+    scene2, clips = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 2, policy, config, reform_every=0))(
         net, jax.random.PRNGKey(2), scene)
     assert_finite((scene2, clips))
     assert clips.actions.shape == (2, 2) and clips.positions.shape == (2, 8, NEW, NUM_JOINTS, 3)
@@ -572,4 +573,4 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
         scene_observations(s, meta["episode_clips"])))(scene)
     np.testing.assert_array_equal(clips.actions[0], np.argmax(np.asarray(logits), axis=1))
     np.testing.assert_array_equal(clips.partner[0], SC.apply_actions(scene.partner, scene.units, clips.actions[0]))
-    np.testing.assert_array_equal(scene2.recent[:, :2], np.asarray(clips.actions)[::-1].T)
+    np.testing.assert_array_equal(SC.unit_recent(scene2)[:, :2], np.asarray(clips.actions)[::-1].T)

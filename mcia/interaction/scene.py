@@ -1,12 +1,16 @@
-"""Scenes of any size (docs/METHOD.md §4 "Large scenes", "Adding characters").
+"""Scenes of any size (docs/METHOD.md §5 "Scenes", "Large scenes", "Adding characters").
 
 A scene holds a fixed capacity of character slots (a multiple of four), so that adding
 characters never changes a shape and never recompiles: a slot is *real* when it holds a
 character of the scene; empty slots and the fillers of the last unit are *imaginary* (generated
-unobserved, never shown, measured or used as a guidance target). Characters are grouped into
-four-character planning units by the greedy distance-based strategy; units are independent
-given the scene, so a scene clip is a ``vmap`` over units, and each unit keeps a distance
-from the other units' characters through their previous clip.
+unobserved, never shown, measured or used as a guidance target). A character keeps its slot for
+the whole scene. Characters are grouped into four-character planning units by the paper's
+greedy distance-based strategy (:func:`form_units`: current pairs are never split), at the start
+from the pairs' grid placements and again inside :func:`rollout` every ``reform_every`` clips as
+the crowd moves; units are independent given the scene, so a scene clip is a ``vmap`` over
+units, and each unit keeps a distance from the other units' characters through their previous
+clip. The novelty memory is per character (whom it was grouped with in its last clips), so it
+survives re-forming; :func:`unit_recent` reads it as each unit's recent re-groupings.
 """
 
 from __future__ import annotations
@@ -34,9 +38,10 @@ class Scene(NamedTuple):
     the next clip observes); real: ``[C]`` 1 for characters of the scene; observed: ``[C]`` 1
     once a character has a history (0 before its first clip); units: ``[U, 4]`` slot indices of
     each planning unit (C = 4U); partner: ``[C]`` each slot's current partner slot, -1 single;
-    recent: ``[U, K]`` each unit's last K re-groupings, newest first (-1 none; what a planner's
-    novelty feature reads; reset when units are re-formed); clip: ``[]`` clips generated after
-    the first (a planner's episode progress).
+    memory: ``[C, K]`` the slot each character was grouped with in its last K clips, newest first
+    (a filler counts, -1 a virtual partner, ``NO_MEMORY`` before its first; what a planner's
+    novelty feature reads through :func:`unit_recent`); clip: ``[]`` clips generated after the
+    first (a planner's episode progress).
     """
 
     window: jax.Array
@@ -44,17 +49,20 @@ class Scene(NamedTuple):
     observed: jax.Array
     units: jax.Array
     partner: jax.Array
-    recent: jax.Array
+    memory: jax.Array
     clip: jax.Array
 
 
 PAIR_SPACING = 2.5  # metres between neighbouring pairs when a scene starts on its grid
+NO_MEMORY = -2  # a memory entry from before the character's first clip
+# Re-form the units before every clip (measured best of 0, 1, 2, 4: docs/DECISIONS.md "Planning units").
+REFORM_EVERY = 1
 
 
-def fresh_recent(partner: jax.Array, units: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
-    """``[U, K]`` holding only each unit's current grouping."""
-    current = unit_actions(partner, units)
-    return jnp.full((units.shape[0], window), -1, jnp.int32).at[:, 0].set(current)
+def fresh_memory(partner: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
+    """``[C, K]`` holding only each character's current partner. partner ``[C]``."""
+    partner = jnp.asarray(partner, jnp.int32)
+    return jnp.full((partner.shape[0], window), NO_MEMORY, jnp.int32).at[:, 0].set(partner)
 
 
 def capacity_for(characters: int) -> int:
@@ -62,33 +70,82 @@ def capacity_for(characters: int) -> int:
     return 4 * max(1, math.ceil(characters / 4))
 
 
-def form_units(hips: np.ndarray, real: np.ndarray) -> np.ndarray:
-    """The greedy distance-based units: repeatedly take the first unplaced real character and
-    its three nearest unplaced real characters; imaginary slots fill the last units.
+def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array) -> jax.Array:
+    """The greedy distance-based units, traceable (``jit``/``scan``, fixed shapes).
 
-    hips ``[C, 2]`` current horizontal positions; real ``[C]``. -> units ``[C / 4, 4]``.
+    The atoms are the current groups: a real character and its real partner (never split), or a
+    real single. Repeatedly the first unplaced atom (lowest slot) opens a unit, which is filled
+    to four characters with the unplaced atoms (that still fit) nearest to its centre; imaginary
+    slots fill what is left, in slot order, so they end up in the last units. Within a unit the
+    order is the order of placement (a pair's lower slot first).
+
+    hips ``[C, 2]`` horizontal pelvis positions; real ``[C]``; partner ``[C]`` (-1 single).
+    -> units ``[C / 4, 4]`` slot indices, every slot exactly once.
     """
-    hips = np.asarray(hips, np.float64)
-    real = np.asarray(real) > 0
-    c = len(real)
+    c = hips.shape[0]
     if c % 4:
         raise ValueError(f"form_units: slot count {c} is not a multiple of 4")
-    unplaced = [i for i in range(c) if real[i]]
-    fillers = [i for i in range(c) if not real[i]]
-    units = []
-    while unplaced:
-        first = unplaced.pop(0)
-        d = [np.linalg.norm(hips[j] - hips[first]) for j in unplaced]
-        near = [unplaced[k] for k in np.argsort(d, kind="stable")[:3]]
-        for j in near:
-            unplaced.remove(j)
-        unit = [first] + near
-        while len(unit) < 4:
-            unit.append(fillers.pop(0))
-        units.append(unit)
-    while fillers:
-        units.append([fillers.pop(0) for _ in range(4)])
-    return np.array(units, np.int32)
+    chex.assert_shape((real, partner), (c,))
+    real = jnp.asarray(real) > 0
+    partner = jnp.asarray(partner, jnp.int32)
+    slot = jnp.arange(c)
+    mate_ok = (partner >= 0) & real & real[jnp.maximum(partner, 0)]
+    mate = jnp.where(mate_ok, partner, -1)
+    leader = real & ((mate < 0) | (slot < mate))  # one slot names each atom
+    size = 1 + (mate >= 0)
+    centre = jnp.where((mate >= 0)[:, None], 0.5 * (hips + hips[jnp.maximum(mate, 0)]), hips)
+    pos = jnp.arange(4)
+
+    def put(row, count, atom, ok):
+        """Write ``atom`` (and its mate) at positions ``count``, ``count + 1`` of ``row [4]``."""
+        row = jnp.where(ok & (pos == count), atom, row)
+        return jnp.where(ok & (mate[atom] >= 0) & (pos == count + 1), mate[atom], row)
+
+    def one_unit(u, carry):
+        placed, units = carry
+        open_ = leader & ~placed
+        ok = open_.any()
+        first = jnp.argmax(open_)
+        row = put(jnp.full((4,), -1, jnp.int32), 0, first, ok)
+        count = jnp.where(ok, size[first], 0)
+        placed = placed.at[first].set(placed[first] | ok)
+        distance = jnp.sum((centre - centre[first]) ** 2, axis=-1)
+        for _ in range(3):  # at most three more atoms fill a unit
+            fits = leader & ~placed & (size <= 4 - count) & ok
+            near = jnp.argmin(jnp.where(fits, distance, jnp.inf))  # ties: the lowest slot
+            take = fits.any()
+            row = put(row, count, near, take)
+            count = count + jnp.where(take, size[near], 0)
+            placed = placed.at[near].set(placed[near] | take)
+        return placed, units.at[u].set(row)
+
+    u = c // 4
+    _, units = jax.lax.fori_loop(0, u, one_unit, (jnp.zeros(c, bool), jnp.full((u, 4), -1, jnp.int32)))
+    # Imaginary slots fill the gaps in order (the greedy leaves exactly as many gaps as fillers).
+    flat = units.reshape(-1)
+    gap = flat < 0
+    fillers = jnp.argsort(real, stable=True)  # imaginary slots first, in slot order
+    flat = jnp.where(gap, fillers[jnp.maximum(jnp.cumsum(gap) - 1, 0)], flat)
+    return flat.reshape(u, 4).astype(jnp.int32)
+
+
+def scene_units(scene: Scene) -> jax.Array:
+    """The units :func:`form_units` makes of a running scene: its pairs at the last frame of
+    each character's window. -> ``[U, 4]``."""
+    return form_units(hips_xz(scene.window[:, -1:])[:, 0], scene.real, scene.partner)
+
+
+def unit_recent(scene: Scene) -> jax.Array:
+    """Each unit's last K re-groupings, newest first, as action indices in the unit's current
+    slot order, read from the characters' memory; a partner outside the unit counts as none;
+    -1 where a member has no memory yet. -> ``[U, K]``."""
+    mem = jnp.swapaxes(scene.memory[scene.units], 1, 2)  # [U, K, 4] global slots
+    local = jnp.full(mem.shape, -1, jnp.int32)
+    for k in range(4):
+        local = jnp.where(mem == scene.units[:, None, k : k + 1], k, local)
+    match = (local[:, :, None, :] == jnp.asarray(G.PARTNER)[None, None]).all(axis=-1)  # [U, K, 10]
+    undefined = (mem == NO_MEMORY).any(axis=-1) | ~match.any(axis=-1)
+    return jnp.where(undefined, -1, jnp.argmax(match, axis=-1)).astype(jnp.int32)
 
 
 def unit_actions(partner: jax.Array, units: jax.Array) -> jax.Array:
@@ -164,10 +221,13 @@ def scene_clip(net: Net, key: jax.Array, scene: Scene, actions: jax.Array, confi
     partner = apply_actions(scene.partner, scene.units, actions)
     # Only real characters have partners (a real one grouped with a filler dances alone).
     partner = jnp.where((scene.real > 0) & (scene.real[jnp.maximum(partner, 0)] > 0) & (partner >= 0), partner, -1)
-    recent = jnp.concatenate([actions[:, None], scene.recent[:, :-1]], axis=1)
+    # Memory keeps whom the action grouped each character with (a filler too): the same re-grouping
+    # reads back from it as long as the units stay the same.
+    grouped = apply_actions(jnp.full_like(scene.partner, -1), scene.units, actions)
+    memory = jnp.concatenate([grouped[:, None], scene.memory[:, :-1]], axis=1)
     # The first clip (nobody observed yet) leaves the clip count at 0.
     clip = scene.clip + jnp.any(scene.observed > 0).astype(jnp.int32)
-    scene = Scene(new_window, scene.real, scene.real, scene.units, partner, recent, clip)
+    scene = Scene(new_window, scene.real, scene.real, scene.units, partner, memory, clip)
     return scene, new_window[:, config.observed:], raw_window[:, config.observed:]
 
 
@@ -200,7 +260,8 @@ def placement_frames(characters: int, capacity: int, spacing: float = PAIR_SPACI
 def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = None,
                 spacing: float = PAIR_SPACING) -> tuple[Scene, np.ndarray]:
     """A scene of ``characters`` real slots (of ``capacity``), nobody observed yet, paired
-    (0,1), (2,3), ...; units are consecutive pairs of pairs. -> (scene, pair-grid hips [C, 2])."""
+    (0,1), (2,3), ...; the units are formed greedily from the pairs' places on the start grid
+    (:func:`placement_frames` with ``spacing``). -> (scene, real ``[C]``)."""
     if characters < 2:
         raise ValueError(f"a scene needs at least 2 characters, got {characters}")
     capacity = capacity_for(characters) if capacity is None else capacity
@@ -210,22 +271,34 @@ def empty_scene(characters: int, config: SpaceConfig, capacity: int | None = Non
     partner = np.arange(capacity) ^ 1  # (0,1), (2,3), ...
     partner = np.where(real[partner] > 0, partner, -1)
     partner = np.where(real > 0, partner, -1).astype(np.int32)
-    units = np.arange(capacity, dtype=np.int32).reshape(-1, 4)
+    _, origin = placement_frames(characters, capacity, spacing, facing="same")
+    grid = origin[np.arange(capacity) // 2][:, [0, 2]]  # both of a pair stand at its grid point
+    units = form_units(jnp.asarray(grid), jnp.asarray(real), jnp.asarray(partner))
     window = jnp.zeros((capacity, config.window, rep.FEATURE_DIM), jnp.float32)
-    units, partner = jnp.asarray(units), jnp.asarray(partner)
+    partner = jnp.asarray(partner)
     return Scene(window, jnp.asarray(real), jnp.zeros(capacity, jnp.float32), units, partner,
-                 fresh_recent(partner, units), jnp.int32(0)), real
+                 fresh_memory(partner), jnp.int32(0)), real
 
 
-def first_clip_frames(yaw: np.ndarray, origin: np.ndarray) -> rep.CanonicalFrame:
-    """Per-unit, per-slot frames ``[U, 4]`` for the first clip under the matching (0,1),(2,3):
-    slot 0 is pair 2u, slot 1 pair 2u + 1; unused slots get pair 2u's frame."""
+def first_clip_frames(yaw: np.ndarray, origin: np.ndarray, units: jax.Array | None = None,
+                      actions: jax.Array | None = None) -> rep.CanonicalFrame:
+    """Per-unit, per-group-slot frames ``[U, 4]`` for a scene's first clip: each group stands
+    where its first member's pair slot was placed (pair ``p`` of :func:`placement_frames` holds
+    slots 2p and 2p + 1); unused group slots get group slot 0's frame.
+
+    yaw ``[C // 2]``, origin ``[C // 2, 3]``; units ``[U, 4]`` (default consecutive: unit u holds
+    pairs 2u and 2u + 1); actions ``[U]`` each unit's grouping (default 0, the pairs (0,1), (2,3)).
+    """
     yaw, origin = jnp.asarray(yaw, jnp.float32), jnp.asarray(origin, jnp.float32)
     u = yaw.shape[0] // 2
-    y = jnp.stack([yaw[0::2], yaw[1::2], yaw[0::2], yaw[0::2]], axis=1)
-    o = jnp.stack([origin[0::2], origin[1::2], origin[0::2], origin[0::2]], axis=1)
-    chex.assert_shape(y, (u, 4))
-    return rep.CanonicalFrame(y, o)
+    units = jnp.arange(4 * u, dtype=jnp.int32).reshape(u, 4) if units is None else jnp.asarray(units, jnp.int32)
+    actions = jnp.zeros((u,), jnp.int32) if actions is None else jnp.asarray(actions, jnp.int32)
+    chex.assert_shape(units, (u, 4))
+    chex.assert_shape(actions, (u,))
+    groups = jnp.asarray(G.REGROUPINGS)[actions]  # [U, 4 group slots, 2] local members
+    first = jnp.where(jnp.asarray(G.SLOT_VALID)[actions], groups[..., 0], groups[:, :1, 0])  # [U, 4]
+    pair = jnp.take_along_axis(units, jnp.maximum(first, 0), axis=1) // 2
+    return rep.CanonicalFrame(yaw[pair], origin[pair])
 
 
 def place_window(template: jax.Array, yaw, origin) -> jax.Array:
@@ -242,7 +315,8 @@ def add_characters(scene: Scene, count: int, templates: jax.Array, yaw: np.ndarr
     (canonical windows ``[count // 2, 2, W, 262]``, e.g. from the environment's bank) puts it
     after placing it at ``(yaw[k], origin[k])``. That window only gives their group its frame:
     newcomers are unobserved in their first clip. Earlier characters keep their windows, and
-    the planning units are re-formed by the greedy strategy. -> the new scene.
+    the planning units are re-formed by the greedy strategy (pairs stay together). Earlier
+    characters keep their memory; a newcomer's starts with its partner. -> the new scene.
     """
     if count < 1 or count % 2:
         raise ValueError(f"characters join in pairs: count must be a positive even number, got {count}")
@@ -263,11 +337,14 @@ def add_characters(scene: Scene, count: int, templates: jax.Array, yaw: np.ndarr
     new_real[slots] = True
     observed = np.asarray(scene.observed).copy()
     observed[slots] = 0.0
-    hips = np.asarray(hips_xz(window[:, -1:]))[:, 0]
-    units = form_units(hips, new_real)
-    units, partner = jnp.asarray(units), jnp.asarray(partner)
-    return Scene(window, jnp.asarray(new_real.astype(np.float32)), jnp.asarray(observed), units, partner,
-                 fresh_recent(partner, units, scene.recent.shape[1]), scene.clip)
+    new = np.zeros(len(real), bool)
+    new[slots] = True
+    # The fillers these slots held are gone: nobody was grouped with a newcomer before.
+    memory = jnp.where(jnp.asarray(new)[jnp.maximum(scene.memory, 0)] & (scene.memory >= 0), -1, scene.memory)
+    memory = jnp.where(jnp.asarray(new)[:, None], fresh_memory(partner, memory.shape[1]), memory)
+    scene = Scene(window, jnp.asarray(new_real.astype(np.float32)), jnp.asarray(observed), scene.units,
+                  jnp.asarray(partner), memory, scene.clip)
+    return scene._replace(units=scene_units(scene))
 
 
 def random_policy(key: jax.Array, scene: Scene, matchings_only: bool = False) -> jax.Array:
@@ -297,18 +374,26 @@ def clip_rotations(features: jax.Array) -> jax.Array:
 
 
 def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
-            mesh=None, progress=None) -> tuple[Scene, SceneClips]:
+            mesh=None, progress=None, *, reform_every: int = REFORM_EVERY) -> tuple[Scene, SceneClips]:
     """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
 
     policy: pure ``(key, scene) -> actions [U]``. A unit holding a character in its first clip
     keeps its grouping (newcomers dance their first clip with the partner they came with).
     mesh: optional device mesh over which each clip's units are split (see :func:`scene_clip`).
     progress: optional host function called with each finished clip's index (a progress bar).
+    reform_every: static; before a clip whose index (``scene.clip``, 0 for the first after the
+    start) is a multiple of it, the units are re-formed (:func:`scene_units`); 0: never. The
+    scene's ``units`` are the ones its last clip was generated with.
     """
+    if reform_every < 0:
+        raise ValueError(f"rollout: reform_every must be >= 0 clips, got {reform_every}")
 
     def body(scene, k):
         if progress is not None:
             k, index = k
+        if reform_every > 0:
+            due = scene.clip % reform_every == 0
+            scene = scene._replace(units=jnp.where(due, scene_units(scene), scene.units))
         k_pol, k_gen = jax.random.split(k)
         current = unit_actions(scene.partner, scene.units)
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
@@ -326,14 +411,15 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
 
 def start_scene(net: Net, key: jax.Array, characters: int, config: SpaceConfig, capacity: int | None = None,
                 spacing: float = PAIR_SPACING, facing: str = "random") -> tuple[Scene, SceneClips]:
-    """A new scene: pairs placed on a grid, each pair's first clip generated with nothing
-    observed (and the cross-group guidance on). -> (scene, the first clip). Pure in ``key``:
-    ``jax.vmap`` it over keys (``characters``, ``capacity``, ``spacing``, ``facing`` static)."""
+    """A new scene: pairs placed on a grid, grouped into units by distance (:func:`empty_scene`),
+    each pair's first clip generated with nothing observed (and the cross-group guidance on).
+    -> (scene, the first clip). Pure in ``key``: ``jax.vmap`` it over keys (``characters``,
+    ``capacity``, ``spacing``, ``facing`` static)."""
     scene, _ = empty_scene(characters, config, capacity, spacing)
     k_place, k_gen = jax.random.split(key)
     yaw, origin = placement_frames(characters, scene.real.shape[0], spacing, facing, k_place)
-    frames = first_clip_frames(yaw, origin)
-    actions = jnp.zeros((scene.units.shape[0],), jnp.int32)
+    actions = unit_actions(scene.partner, scene.units)  # everyone starts with the partner placed beside
+    frames = first_clip_frames(yaw, origin, scene.units, actions)
     scene, new, raw = scene_clip(net, k_gen, scene, actions, config, frames=frames)
     first = SceneClips(rep.features_to_positions(new)[None], scene.partner[None], actions[None],
                        rep.features_to_positions(raw)[None], clip_rotations(new)[None])

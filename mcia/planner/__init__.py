@@ -22,7 +22,8 @@ DEFAULT_PLANNER_PATH = Path(__file__).resolve().parents[1] / "assets" / "planner
 
 def scene_observations(scene: SC.Scene, episode_clips: int) -> E.Observation:
     """Each unit's observation, as the environment builds it (episode progress from the scene's
-    clip count). -> leading axis ``[U]``."""
+    clip count; the novelty counts from its characters' memory, :func:`SC.unit_recent`).
+    -> leading axis ``[U]``."""
     actions = SC.unit_actions(scene.partner, scene.units)
     windows = scene.window[scene.units]  # [U, 4, W, 262]
 
@@ -30,7 +31,7 @@ def scene_observations(scene: SC.Scene, episode_clips: int) -> E.Observation:
         state = E.EnvState(window, action, recent, scene.clip, jnp.float32(0.0))
         return E.observe(state, episode_clips)
 
-    return jax.vmap(one)(windows, actions, scene.recent)
+    return jax.vmap(one)(windows, actions, SC.unit_recent(scene))
 
 
 def load_planner(path: str | Path) -> tuple[Planner, dict, dict]:

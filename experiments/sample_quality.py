@@ -44,6 +44,7 @@ from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
 from mcia.evaluation import motion_metrics as mm
+from mcia.evaluation import realism
 from mcia.evaluation import seams
 from mcia.evaluation.held_out import held_out_windows, median_skeletons, window_metrics
 from mcia.interaction.space import SpaceConfig
@@ -99,6 +100,13 @@ def seam_scalars(positions: np.ndarray, seam: int, half: int) -> dict:
     whose frames ``seam:`` follow a given prefix (:mod:`mcia.evaluation.seams`)."""
     summary = seams.summarize(seams.seam_scores(jnp.asarray(positions), seam, half))
     return {k: round(summary[k], 6) for k in SEAM_KEYS}
+
+
+def fid_scalars(pair: np.ndarray, reference: dict) -> dict:
+    """FID_k, FID_g, FID_i (Bailando's kinetic and geometric features, the interaction features) of
+    pair windows ``[N, 2, F, 22, 3]`` against ``reference`` Gaussians (:func:`realism.reference_stats`)."""
+    stats = realism.reference_stats(pair)
+    return {f"fid_{name[0]}": round(realism.fid(stats[name], reference[name]), 4) for name in realism.FEATURE_SETS}
 
 
 def goal(value: float, target, met: bool) -> dict:
@@ -224,7 +232,13 @@ def main(argv: list[str] | None = None) -> dict:
     half = seams.fitting_half(frames, h)
     data_s = scalars(data) | seam_scalars(data_positions, h, half)
     inpainted_s = scalars(kinds["inpainted"]) | seam_scalars(kinds["inpainted"]["positions"], h, half)
-    result = {**scalars(kinds["unconditional"])}
+    # FID of the generated frames h: against every held-out window's frames h:; the data's own is
+    # the split-half floor (one half of the held-out windows against the other).
+    reference = realism.reference_stats(data_positions[:, :, h:])
+    fids = {name: fid_scalars(kinds[name]["positions"][:, :, h:], reference) for name in kinds}
+    data_s |= {f"fid_{k[0]}": round(v, 4) for k, v in realism.split_half_fid(data_positions[:, :, h:]).items()}
+    inpainted_s |= fids["inpainted"]
+    result = {**scalars(kinds["unconditional"]), **fids["unconditional"]}
     result |= {f"inpainted_{k}": v for k, v in inpainted_s.items() if k not in SEAM_KEYS}
     result |= {k: inpainted_s[k] for k in SEAM_KEYS}  # the seam exists only where a prefix was given
     result |= {f"data_{k}": v for k, v in data_s.items()}

@@ -214,7 +214,7 @@ def _window(seed=0, observed_frames=4):
     return observed, mask
 
 
-FAST = SamplerConfig(num_steps=6)
+FAST = SamplerConfig(num_steps=6, decode="positions")  # these tests check the sampler, no representation
 
 
 @pytest.fixture(scope="module")
@@ -283,7 +283,7 @@ def test_guidance_pulls_toward_target(trained_like):
     pull = lambda x0: -jnp.sum((x0 - target) ** 2)  # noqa: E731
     draw = jax.jit(
         lambda s: sample(make_denoise_fn(model, params), jax.random.PRNGKey(0), observed, mask,
-                         SamplerConfig(num_steps=6), 0, guidance_fn=pull, guidance_scale=s)
+                         SamplerConfig(num_steps=6, decode="positions"), 0, guidance_fn=pull, guidance_scale=s)
     )  # the scale is traced, so all three draws share one compilation
     dist = lambda x: float(jnp.linalg.norm((x - target)[:, 4:]))  # noqa: E731
     free, mild, strong = (draw(jnp.float32(s)) for s in (0.0, 0.1, 0.25))
@@ -302,7 +302,7 @@ def test_classifier_free_guidance_combines_conditional_and_null():
         return jnp.broadcast_to(levels[c][:, None, None, None], x.shape)
 
     observed, mask = _window()
-    config = SamplerConfig(num_steps=4, cfg_scale=3.0)
+    config = SamplerConfig(num_steps=4, cfg_scale=3.0, decode="positions")
     x0 = jax.jit(lambda k: sample(denoise, k, observed, 0.0 * mask, config, 1, null_motion_type=2))(
         jax.random.PRNGKey(0)
     )
@@ -340,7 +340,7 @@ def test_sampler_matches_ddim_on_gaussian_data(schedule):
 
     observed = jnp.zeros((2, 4, D))
     key = jax.random.PRNGKey(0)
-    draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, SamplerConfig(num_steps=20), 0))(key)
+    draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, SamplerConfig(num_steps=20, decode="positions"), 0))(key)
     z = jax.random.normal(jax.random.split(key)[0], observed.shape)  # the sampler's initial noise
     gain, offset = affine_map(20)
     np.testing.assert_allclose(draw, gain * z + offset, atol=2e-4)

@@ -31,8 +31,8 @@ def test_sampler_feeds_observed_frames_clean():
     observed = jnp.full((2, 6, 262), 0.7)
     mask = jnp.zeros((2, 6, 1)).at[:, :1].set(1.0)
     key = jax.random.PRNGKey(0)
-    clean = smp.sample(copy_first, key, observed, mask, smp.SamplerConfig(num_steps=1, clean_observed=True), 0)
-    noisy = smp.sample(copy_first, key, observed, mask, smp.SamplerConfig(num_steps=1, clean_observed=False), 0)
+    clean = smp.sample(copy_first, key, observed, mask, smp.SamplerConfig(num_steps=1, clean_observed=True, decode="positions"), 0)
+    noisy = smp.sample(copy_first, key, observed, mask, smp.SamplerConfig(num_steps=1, clean_observed=False, decode="positions"), 0)
     np.testing.assert_allclose(np.asarray(clean), 0.7, atol=1e-5)
     assert np.abs(np.asarray(noisy)[:, 1:] - 0.7).max() > 0.05
 

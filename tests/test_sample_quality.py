@@ -142,8 +142,10 @@ def test_sample_quality_end_to_end(tmp_path):
     result = sample_quality.main([
         "--model", model, "--out", str(out), "--samples", "4", "--ddim-steps", "2", "--animated", "2",
         "--data", str(duets), "--cache", str(tmp_path / "cache"), "--observed-frames", "5",
+        "--decode", "positions",  # positions as the network predicts them: an untrained one does not continue
     ])
-    for key in ("median_partner_hip_distance_m", "data_median_partner_hip_distance_m", "penetration_share",
+    for key in ("fid_k", "fid_g", "fid_i", "inpainted_fid_k", "data_fid_k", "data_fid_g", "data_fid_i",
+                "median_partner_hip_distance_m", "data_median_partner_hip_distance_m", "penetration_share",
                 "data_penetration_share", "foot_skating", "data_foot_skating", "bone_length_error_m",
                 "mean_jerk", "data_mean_jerk", "inpainted_foot_skating", "inpainted_mean_jerk", "seconds"):
         assert np.isfinite(result[key]), key
@@ -158,6 +160,8 @@ def test_sample_quality_end_to_end(tmp_path):
     low, high = goals["unconditional_median_partner_hip_distance_m"]["target"]
     assert low == pytest.approx(0.85 * result["data_median_partner_hip_distance_m"], abs=1e-5) and high > low
     assert goals["all"] is False
+    # Real windows are far closer to each other than an untrained model's are to them.
+    assert result["data_fid_k"] < result["inpainted_fid_k"] and result["data_fid_g"] < result["fid_g"]
     # Held-out data: two real dancers at salsa distance, on their own median skeletons.
     assert 0.3 < result["data_median_partner_hip_distance_m"] < 1.5
     assert result["data_bone_length_error_m"] < 0.01

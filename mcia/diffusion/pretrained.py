@@ -216,7 +216,8 @@ def sample_batch(
     types = jnp.broadcast_to(jnp.asarray(motion_type, jnp.int32), keys.shape[:1])
 
     def one(key, obs, m, c):
-        return sample(fn, key, obs, m, config, c, guidance_fn=guidance_fn, null_motion_type=model.null_motion_type)
+        return sample(fn, key, obs, m, config, c, guidance_fn=guidance_fn, null_motion_type=model.null_motion_type,
+                      stats=model.stats)
 
     return jax.vmap(one)(keys, observed, mask, types)
 

@@ -8,6 +8,9 @@ One ``lax.scan`` over the DDIM steps; each step:
     x0 = x0 + s · ∇_x0 J(x0)            # guide (gradient w.r.t. x0 only, never through g)
     x_{u−1} = DDIM(x_u, x0, u)
 
+and the final window's joint positions are integrated from its velocity features, starting at
+the last observed frame (``SamplerConfig.decode``, :func:`integrate_velocities`).
+
 :func:`denoise_step` is that step for a batch of windows and :func:`denoise_loop` the scan over
 it; :func:`sample` draws one two-person window with them (``jax.vmap`` it over groups), and a
 caller that guides all its windows against each other's current x0 (the interaction space's
@@ -19,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 import functools
-from typing import Callable, NamedTuple
+from typing import Callable, Literal, NamedTuple
 
 import chex
 import jax
@@ -27,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia import representation as rep
+from mcia.data.skeleton import BONES
 from mcia.diffusion.denoiser import DenoiserApply
 from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps
 
@@ -50,8 +54,19 @@ class SamplerConfig:
     # with observed-prefix conditioning (TrainConfig.prefix_prob > 0) saw them. False is plain
     # replacement inpainting, which leaves a jump at the seam (docs/DECISIONS.md).
     clean_observed: bool = True
+    # Where a window's joint positions come from: "velocities" integrates the predicted per-frame
+    # velocities from the last observed frame (bone lengths kept), so a clip continues its prefix;
+    # "positions" reads the position features as predicted, which the trained models over-smooth
+    # (joints move 0.003 m/frame against the data's 0.016) and place ~0.1 m off the prefix.
+    decode: Literal["positions", "velocities"] = "velocities"
+    # Per-frame pull of the integrated positions towards the position features (decode "velocities")
+    decode_anchor: float = 0.0
 
     def __post_init__(self):
+        if self.decode not in ("positions", "velocities"):
+            raise ValueError(f"SamplerConfig.decode must be 'positions' or 'velocities', got {self.decode!r}")
+        if not 0.0 <= self.decode_anchor <= 1.0:
+            raise ValueError(f"SamplerConfig.decode_anchor must lie in [0, 1], got {self.decode_anchor}")
         if self.num_steps < 1:
             raise ValueError(f"SamplerConfig: num_steps must be >= 1, got {self.num_steps}")
         if self.eta < 0.0:
@@ -178,6 +193,74 @@ def seam_aligner(observed: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStats,
     return lambda x0: jax.vmap(lambda x, o, m: align_to_observed(x, o, m, stats, blend))(x0, observed, mask)
 
 
+def relength_bones(points: jnp.ndarray, lengths: jnp.ndarray) -> jnp.ndarray:
+    """Joints ``[..., 22, 3]`` with every bone reset to ``lengths [..., 21]`` (in ``BONES`` order),
+    keeping the pelvis and each bone's direction; parents are placed before their children."""
+    out = [points[..., 0, :]] + [None] * (points.shape[-2] - 1)
+    for b, (child, parent) in enumerate(BONES):
+        d = points[..., child, :] - points[..., parent, :]
+        unit = d / jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + 1e-12)
+        out[child] = out[parent] + lengths[..., b : b + 1] * unit
+    return jnp.stack(out, axis=-2)
+
+
+def integrate_velocities(x0: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStats, anchor: float = 0.0) -> jnp.ndarray:
+    """Positions of a window from its own velocity features (``SamplerConfig.decode = "velocities"``).
+
+    x0 normalised ``[2, F, 262]``; mask broadcastable to it, 1 on each person's observed prefix of
+    ``h`` frames. Per person, joints start at the last observed frame ``s = h - 1`` (the model's
+    own first frame when ``h = 0``) and move by the velocities, pulled towards the position
+    features ``q`` by ``anchor`` per frame (a complementary filter: the velocities give the motion,
+    the positions hold the body and the partner where the model puts them, so that integration
+    does not drift over many clips):
+
+        p[t] = (1 - anchor) (p[t-1] + v[t-1]) + anchor q[t]        for t > s.
+
+    Each generated frame's bones are then reset to the start frame's lengths (integration drifts
+    them), and the generated frames' velocities to the new positions' differences (the last frame
+    keeps its own). Observed frames are returned as they are. -> normalised ``[2, F, 262]``.
+    """
+    f = x0.shape[1]
+    frames = jnp.broadcast_to(mask, x0.shape)[..., 0]  # [2, F]
+    h = jnp.sum(frames > 0, axis=1).astype(jnp.int32)  # [2]
+    x = rep.denormalize(x0, stats)
+    pos = rep.features_to_positions(x)  # [2, F, 22, 3]
+    vel = rep.features_to_velocities(x)
+    start = jnp.maximum(h - 1, 0)  # [2]
+    after = (jnp.arange(f)[None, :] > start[:, None]).astype(pos.dtype)[..., None, None]  # [2, F, 1, 1]
+
+    def step(p, inputs):
+        q, v_prev, moving = inputs  # [2, 22, 3] each, moving [2, 1, 1]
+        nxt = (1.0 - anchor) * (p + v_prev) + anchor * q
+        p = moving * nxt + (1.0 - moving) * q  # frames up to the start keep their positions
+        return p, p
+
+    v_prev = jnp.concatenate([jnp.zeros_like(vel[:, :1]), vel[:, :-1]], axis=1)  # v[t-1] at t
+    _, integrated = jax.lax.scan(step, pos[:, 0], (jnp.moveaxis(pos, 1, 0), jnp.moveaxis(v_prev, 1, 0),
+                                                   jnp.moveaxis(after, 1, 0)))
+    integrated = jnp.moveaxis(integrated, 0, 1)  # [2, F, 22, 3]
+    start_pose = jnp.take_along_axis(pos, start[:, None, None, None], axis=1)  # [2, 1, 22, 3]
+    integrated = relength_bones(integrated, rep.bone_lengths(start_pose))  # no step in a limb at the seam
+    new_pos = jnp.where(after > 0, integrated, pos)
+    t = jnp.arange(f)[None, :, None, None]
+    diffs = jnp.concatenate([new_pos[:, 1:] - new_pos[:, :-1], vel[:, -1:]], axis=1)
+    new_vel = jnp.where((t >= h[:, None, None, None]) & (t < f - 1), diffs, vel)
+    out = x.at[..., rep.POSITIONS].set(new_pos.reshape(2, f, -1)).at[..., rep.VELOCITIES].set(new_vel.reshape(2, f, -1))
+    return rep.normalize(out, stats)
+
+
+def window_decoder(mask: jnp.ndarray, stats: rep.NormStats | None, config: SamplerConfig) -> Callable | None:
+    """``x0 [B, 2, F, 262] -> x0`` turning the network's prediction into a window as
+    ``config.decode`` asks (:func:`integrate_velocities`), mask ``[B, 2, F, ...]``; None for
+    "positions" (the prediction as it is)."""
+    if config.decode == "positions":
+        return None
+    if stats is None:
+        raise ValueError('SamplerConfig.decode="velocities" needs the normalisation stats (stats=); '
+                         'pass them, or use decode="positions"')
+    return lambda x0: jax.vmap(lambda x, m: integrate_velocities(x, m, stats, config.decode_anchor))(x0, mask)
+
+
 def denoise_step(
     denoise_fn: DenoiseFn,
     schedule: Schedule,
@@ -222,9 +305,13 @@ class Denoised(NamedTuple):
 def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfig, key: jax.Array,
                  observed: jnp.ndarray, mask: jnp.ndarray, motion_type: jnp.ndarray,
                  null_motion_type: int | None = None, guide_batch: Callable | None = None,
-                 align: Callable | None = None) -> Denoised:
+                 align: Callable | None = None, stats: rep.NormStats | None = None) -> Denoised:
     """The whole chain for a batch ``observed, mask [B, 2, F, 262]``: one ``lax.scan`` of
-    :func:`denoise_step` over the DDIM steps, from noise drawn with ``key``. -> :class:`Denoised`."""
+    :func:`denoise_step` over the DDIM steps, from noise drawn with ``key``, and the final window
+    decoded as ``config.decode`` asks (``stats`` needed for "velocities"). Decoding only the final
+    window, not every step's x0, is measured: decoded at every step, partners drift apart
+    (unconditional median hip distance 0.98 m against the data's 0.72). -> :class:`Denoised`."""
+    decode = window_decoder(jnp.broadcast_to(mask, observed.shape), stats, config)
     timesteps = ddim_timesteps(schedule.num_steps, config.num_steps)
     previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
     noise_key, step_key = jax.random.split(key)
@@ -239,6 +326,8 @@ def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfi
     x_start = jax.random.normal(noise_key, observed.shape, jnp.float32)
     x0, _ = jax.lax.scan(step, x_start, steps)
     raw = inpaint(x0, observed, mask)
+    if decode is not None:
+        raw = decode(raw)
     return Denoised(raw if align is None else align(raw), raw)
 
 
@@ -262,6 +351,7 @@ def sample(
 
     observed: ``[2, F, 262]`` normalised features (anything where unobserved); mask: ``[2, F, 262]``
     or broadcastable (e.g. ``[2, F, 1]``), 1 on observed entries (a virtual partner: all 0);
+    stats: the normalisation statistics (needed by seam blending and ``config.decode = "velocities"``);
     motion_type: int scalar; guidance_fn: ``[2, F, 262] -> scalar`` to maximise, stepped by
     ``guidance_scale`` (s), or None (no guidance is compiled); align_blend: seam blending frames
     (:func:`align_to_observed`; needs ``stats``). ``null_motion_type`` is required when
@@ -281,7 +371,7 @@ def sample(
     if guidance_fn is not None:
         guide_batch = lambda x0: guide(x0[0], guidance_fn, guidance_scale, mask, guidance_precondition)[None]  # noqa: E731
     out = denoise_loop(denoise_fn, schedule, config, key, observed[None], mask[None], motion_type[None],
-                       null_motion_type, guide_batch, align)
+                       null_motion_type, guide_batch, align, stats)
     out = Denoised(out.x0[0], out.raw[0])
     return out if return_raw else out.x0
 

@@ -264,7 +264,8 @@ def _parallel(net: Net, slots: Slots, external: Targets, config: SpaceConfig) ->
     types = jnp.full((s_count,), net.motion_type, jnp.int32)
     out = smp.denoise_loop(net.denoise, net.schedule, config.sampler, slots.keys[0], observed, mask, types,
                            net.null_type, guide_all if g.active else None,
-                           smp.seam_aligner(observed, mask, net.stats, config.seam_blend) if config.seam_blend else None)
+                           smp.seam_aligner(observed, mask, net.stats, config.seam_blend) if config.seam_blend else None,
+                           stats=net.stats)
     valid = slots.valid[:, None, None, None]
     to_world = jax.vmap(lambda x, f: _to_world(x, f, net))
     return smp.Denoised(to_world(out.x0, frames) * valid, to_world(out.raw, frames) * valid)

@@ -1,0 +1,106 @@
+"""Decoding a window's positions from its velocity features (SamplerConfig.decode)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcia import representation as rep
+from mcia.data.skeleton import BONES, SMPL_PARENTS
+from mcia.diffusion import sampler as smp
+
+FRAMES = 12
+H = 4
+
+
+def _skeleton() -> np.ndarray:
+    """A rest pose ``[22, 3]``: each joint 0.1-0.3 m from its parent in a fixed direction."""
+    rng = np.random.default_rng(0)
+    pose = np.zeros((22, 3))
+    pose[0] = [0.0, 0.9, 0.0]
+    for j in range(1, 22):
+        d = rng.normal(size=3)
+        pose[j] = pose[SMPL_PARENTS[j]] + rng.uniform(0.1, 0.3) * d / np.linalg.norm(d)
+    return pose
+
+
+def _walk(frames: int = FRAMES) -> np.ndarray:
+    """Two persons walking on curved paths, ``[2, frames + 1, 22, 3]`` (rigid bodies)."""
+    pose = _skeleton()
+    t = np.arange(frames + 1)[:, None]
+    out = []
+    for p, (vx, vz) in enumerate([(0.02, 0.01), (-0.015, 0.025)]):
+        path = np.concatenate([vx * t + 0.001 * t**2, 0 * t, vz * t + p], axis=1)  # [F+1, 3]
+        out.append(pose[None] + path[:, None])
+    return np.stack(out).astype(np.float32)
+
+
+def _stats() -> rep.NormStats:
+    rng = np.random.default_rng(1)
+    return rep.NormStats(mean=rng.normal(size=262).astype(np.float32) * 0.1,
+                         std=rng.uniform(0.5, 2.0, size=262).astype(np.float32))
+
+
+def _decode(x, mask, stats):
+    return jax.jit(lambda a, m: smp.integrate_velocities(a, m, stats))(x, mask)
+
+
+def test_positions_follow_the_velocities_from_the_last_observed_frame():
+    stats = _stats()
+    truth = rep.motion_to_features(jnp.asarray(_walk()), None)  # [2, F, 262]
+    # The prediction's positions are frozen after the prefix (what the trained models do); its
+    # velocities are right: decoding recovers the true positions.
+    pos = rep.features_to_positions(truth)
+    frozen = jnp.concatenate([pos[:, :H], jnp.repeat(pos[:, H - 1 : H], FRAMES - H, axis=1)], axis=1)
+    x = truth.at[..., rep.POSITIONS].set(frozen.reshape(2, FRAMES, 66))
+    mask = jnp.zeros((2, FRAMES, 1)).at[:, :H].set(1.0)
+    out = rep.denormalize(_decode(rep.normalize(x, stats), mask, stats), stats)
+    np.testing.assert_allclose(rep.features_to_positions(out), pos, atol=1e-4)
+    # Observed frames come back exactly; rotations and contacts are untouched.
+    np.testing.assert_allclose(out[:, :H], x[:, :H], atol=1e-5)
+    np.testing.assert_allclose(out[..., rep.VELOCITIES.stop:], x[..., rep.VELOCITIES.stop:], atol=1e-5)
+
+
+def test_a_person_observing_nothing_starts_at_its_own_first_frame():
+    stats = _stats()
+    truth = rep.motion_to_features(jnp.asarray(_walk()), None)
+    # Positions off by 0.3 m after A's prefix and after B's first frame.
+    offset = jnp.zeros((2, FRAMES, 22, 3)).at[0, H:].set(0.3).at[1, 1:].set(0.3)
+    x = truth.at[..., rep.POSITIONS].add(offset.reshape(2, FRAMES, 66))
+    mask = jnp.zeros((2, FRAMES, 1)).at[0, :H].set(1.0)  # person B observes nothing
+    out = rep.denormalize(_decode(rep.normalize(x, stats), mask, stats), stats)
+    np.testing.assert_allclose(rep.features_to_positions(out), rep.features_to_positions(truth), atol=1e-4)
+
+
+def test_bones_keep_the_window_median_length_and_velocities_match_positions():
+    stats = _stats()
+    truth = rep.motion_to_features(jnp.asarray(_walk()), None)
+    rng = np.random.default_rng(2)
+    noisy_vel = truth[..., rep.VELOCITIES] + 0.01 * rng.normal(size=(2, FRAMES, 66)).astype(np.float32)
+    x = truth.at[..., rep.VELOCITIES].set(noisy_vel)
+    mask = jnp.zeros((2, FRAMES, 1)).at[:, :H].set(1.0)
+    out = rep.denormalize(_decode(rep.normalize(x, stats), mask, stats), stats)
+    p = np.asarray(rep.features_to_positions(out))
+    lengths = np.asarray(rep.bone_lengths(rep.features_to_positions(truth)))  # rigid: the same every frame
+    np.testing.assert_allclose(np.asarray(rep.bone_lengths(jnp.asarray(p)))[:, H:], lengths[:, H:], atol=1e-4)
+    # The generated frames' velocities are the differences of the decoded positions.
+    v = np.asarray(rep.features_to_velocities(out))
+    np.testing.assert_allclose(v[:, H:-1], p[:, H + 1:] - p[:, H:-1], atol=1e-4)
+    # and the seam follows the observed velocity: p[H] = p[H-1] + v[H-1] up to the bone reset.
+    assert np.abs(p[:, H, 0] - (p[:, H - 1, 0] + v[:, H - 1, 0])).max() < 1e-4  # the pelvis exactly
+
+
+def test_relength_bones_sets_each_length():
+    pose = jnp.asarray(_skeleton(), jnp.float32)
+    lengths = jnp.linspace(0.1, 0.5, len(BONES))
+    out = smp.relength_bones(pose, lengths)
+    np.testing.assert_allclose(rep.bone_lengths(out), lengths, atol=1e-5)
+    np.testing.assert_allclose(out[0], pose[0])
+
+
+def test_decode_needs_stats_and_a_known_mode():
+    with pytest.raises(ValueError, match="stats"):
+        smp.window_decoder(jnp.zeros((1, 2, FRAMES, 1)), None, smp.SamplerConfig())
+    assert smp.window_decoder(jnp.zeros((1, 2, FRAMES, 1)), None, smp.SamplerConfig(decode="positions")) is None
+    with pytest.raises(ValueError, match="decode"):
+        smp.SamplerConfig(decode="rotations")

@@ -55,7 +55,7 @@ class Scene(NamedTuple):
 
 PAIR_SPACING = 2.5  # metres between neighbouring pairs when a scene starts on its grid
 NO_MEMORY = -2  # a memory entry from before the character's first clip
-# Re-form the units before every clip (measured best of 0, 1, 2, 4: docs/DECISIONS.md "Planning units").
+# Re-form the units before every clip: the most partners met of 0, 1, 2, 4 (docs/DECISIONS.md "Planning units").
 REFORM_EVERY = 1
 
 

@@ -104,3 +104,21 @@ def test_decode_needs_stats_and_a_known_mode():
     assert smp.window_decoder(jnp.zeros((1, 2, FRAMES, 1)), None, smp.SamplerConfig(decode="positions")) is None
     with pytest.raises(ValueError, match="decode"):
         smp.SamplerConfig(decode="rotations")
+
+
+def test_a_ramped_rigid_step_survives_decoding_and_leaves_the_seam():
+    from mcia.interaction.guidance import rigid_precondition
+
+    stats = _stats()
+    x = rep.normalize(rep.motion_to_features(jnp.asarray(_walk()), None), stats)
+    mask = jnp.zeros((2, FRAMES, 1)).at[:, :H].set(1.0)
+    # A gradient on the pelvis's x only, the same on every generated frame: a push of 1 cm.
+    grad = jnp.zeros_like(x).at[:, H:, 0].set(0.01 * stats.std[0])
+    ramp = 4
+    step = jax.jit(lambda g: rigid_precondition(g, stats, 0.0, H, ramp))(grad)
+    before = rep.features_to_positions(rep.denormalize(_decode(x, mask, stats), stats))
+    after = rep.features_to_positions(rep.denormalize(_decode(x + step * (1 - mask), mask, stats), stats))
+    moved = np.asarray(after - before)[..., 0]  # [2, F, 22] x shift of every joint
+    np.testing.assert_allclose(moved[:, :H + 1], 0.0, atol=1e-5)  # observed frames and the seam stay
+    np.testing.assert_allclose(moved[:, H + ramp:], 0.01, atol=1e-4)  # the whole body, after the ramp
+    assert np.all(np.diff(moved[:, H:H + ramp + 1, 0], axis=1) >= -1e-6)  # growing in between

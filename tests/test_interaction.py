@@ -39,8 +39,10 @@ REPO = Path(__file__).resolve().parents[1]
 H, NEW = 4, 6
 W = H + NEW
 # Guidance strong enough to dominate the random tiny model's output.
-CFG = S.SpaceConfig(observed=H, new=NEW, seam_blend=NEW, sampler=SamplerConfig(num_steps=2),
-                    guidance=GD.GuidanceConfig(guidance_scale=20.0, acc_weight=0.0))
+# A 6-frame clip: the rigid step reaches its full size 2 frames after the seam. Positions as
+# predicted: the random tiny model's velocities (unit stats) are metres per frame of noise.
+CFG = S.SpaceConfig(observed=H, new=NEW, seam_blend=NEW, sampler=SamplerConfig(num_steps=2, decode="positions"),
+                    guidance=GD.GuidanceConfig(guidance_scale=20.0, acc_weight=0.0, guidance_ramp=2))
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)
 NO_EXTERNAL = GD.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))

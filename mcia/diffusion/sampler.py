@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia import representation as rep
-from mcia.data.skeleton import BONES
+from mcia.data.skeleton import BONES, PELVIS
 from mcia.diffusion.denoiser import DenoiserApply
 from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps
 
@@ -59,14 +59,17 @@ class SamplerConfig:
     # "positions" reads the position features as predicted, which the trained models over-smooth
     # (joints move 0.003 m/frame against the data's 0.016) and place ~0.1 m off the prefix.
     decode: Literal["positions", "velocities"] = "velocities"
-    # Per-frame pull of the integrated positions towards the position features (decode "velocities")
-    decode_anchor: float = 0.0
+    # Per-frame pull of the integrated pose (about the pelvis) towards the position features' pose,
+    # and of the integrated pelvis towards their pelvis (decode "velocities"; integrate_velocities)
+    decode_anchor: float = 0.05  # measured in scenes: 0 drifts the poses (FID_g 147 against 19)
+    decode_root_anchor: float = 0.02  # 0: new partners stay 1.85 m apart; 0.05: TS 0.069 against 0.053
 
     def __post_init__(self):
         if self.decode not in ("positions", "velocities"):
             raise ValueError(f"SamplerConfig.decode must be 'positions' or 'velocities', got {self.decode!r}")
-        if not 0.0 <= self.decode_anchor <= 1.0:
-            raise ValueError(f"SamplerConfig.decode_anchor must lie in [0, 1], got {self.decode_anchor}")
+        for name in ("decode_anchor", "decode_root_anchor"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"SamplerConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.num_steps < 1:
             raise ValueError(f"SamplerConfig: num_steps must be >= 1, got {self.num_steps}")
         if self.eta < 0.0:
@@ -204,17 +207,20 @@ def relength_bones(points: jnp.ndarray, lengths: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack(out, axis=-2)
 
 
-def integrate_velocities(x0: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStats, anchor: float = 0.0) -> jnp.ndarray:
+def integrate_velocities(x0: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStats, anchor: float = 0.0,
+                         root_anchor: float = 0.0) -> jnp.ndarray:
     """Positions of a window from its own velocity features (``SamplerConfig.decode = "velocities"``).
 
     x0 normalised ``[2, F, 262]``; mask broadcastable to it, 1 on each person's observed prefix of
     ``h`` frames. Per person, joints start at the last observed frame ``s = h - 1`` (the model's
-    own first frame when ``h = 0``) and move by the velocities, pulled towards the position
-    features ``q`` by ``anchor`` per frame (a complementary filter: the velocities give the motion,
-    the positions hold the body and the partner where the model puts them, so that integration
-    does not drift over many clips):
+    own first frame when ``h = 0``) and move by the velocities; the pose about the pelvis is pulled
+    towards the position features' pose ``q`` by ``anchor`` per frame (a complementary filter: the
+    velocities give the motion, the positions hold the pose, which integration alone lets drift
+    over many clips), and the pelvis towards the position features' pelvis by ``root_anchor``.
+    With ``o = p[t-1] + v[t-1]`` the integrated step and index 0 the pelvis, for ``t > s``:
 
-        p[t] = (1 - anchor) (p[t-1] + v[t-1]) + anchor q[t]        for t > s.
+        p[t, 0] = (1 - root_anchor) o[0] + root_anchor q[t, 0]
+        p[t] = p[t, 0] + (1 - anchor) (o - o[0]) + anchor (q[t] - q[t, 0])
 
     Each generated frame's bones are then reset to the start frame's lengths (integration drifts
     them), and the generated frames' velocities to the new positions' differences (the last frame
@@ -231,7 +237,9 @@ def integrate_velocities(x0: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStat
 
     def step(p, inputs):
         q, v_prev, moving = inputs  # [2, 22, 3] each, moving [2, 1, 1]
-        nxt = (1.0 - anchor) * (p + v_prev) + anchor * q
+        moved = p + v_prev
+        root = (1.0 - root_anchor) * moved[:, PELVIS:PELVIS + 1] + root_anchor * q[:, PELVIS:PELVIS + 1]
+        nxt = root + (1.0 - anchor) * (moved - moved[:, PELVIS:PELVIS + 1]) + anchor * (q - q[:, PELVIS:PELVIS + 1])
         p = moving * nxt + (1.0 - moving) * q  # frames up to the start keep their positions
         return p, p
 
@@ -258,7 +266,8 @@ def window_decoder(mask: jnp.ndarray, stats: rep.NormStats | None, config: Sampl
     if stats is None:
         raise ValueError('SamplerConfig.decode="velocities" needs the normalisation stats (stats=); '
                          'pass them, or use decode="positions"')
-    return lambda x0: jax.vmap(lambda x, m: integrate_velocities(x, m, stats, config.decode_anchor))(x0, mask)
+    return lambda x0: jax.vmap(lambda x, m: integrate_velocities(x, m, stats, config.decode_anchor,
+                                                                 config.decode_root_anchor))(x0, mask)
 
 
 def denoise_step(

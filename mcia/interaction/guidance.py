@@ -35,13 +35,16 @@ class GuidanceConfig:
     enabled: bool = dataclasses.field(default=True, metadata={"flag": "guidance"})
     tau: float = 1.0  # social-distance threshold of J_hip, metres (proxemics' personal space)
     hip_weight: float = 1.0  # lambda_hip
-    # lambda_acc (J_acc in (m/s^2)^2). Off by default since seam blending makes the seam continuous:
-    # at 3e-6 its per-joint gradient put a jerk a few frames after each seam (docs/DECISIONS.md).
-    acc_weight: float = 0.0
+    # lambda_acc (J_acc in (m/s^2)^2), the paper's seam smoothness; with clips decoded from their
+    # velocities its effect is small (N = 16, 8 seeds: TS 0.050 against 0.051 off; docs/DECISIONS.md)
+    acc_weight: float = 3e-6
     seam_frames: int = 5  # frames on each side of the seam that J_acc looks at
     guidance_scale: float = 10.0  # s; measured: non-partner closeness 7.9 % off, 1.5 % at 3, 0.15 % at 10
     rigid_guidance: bool = True  # the hip gradient moves the whole body (see rigid_precondition)
     guidance_smooth: float = 4.0  # frames (Gaussian sigma) over which the rigid hip step is smoothed
+    # Frames over which the rigid hip step grows from 0 at the first generated frame (which must
+    # follow the last observed one: decoded from velocities, a step there would be dropped)
+    guidance_ramp: int = 10
 
     @property
     def active(self) -> bool:
@@ -105,7 +108,7 @@ def temporal_smoothing(frames: int, sigma: float, start: int = 0) -> np.ndarray:
 
 
 def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: float = 0.0,
-                       smooth_start: int = 0) -> jax.Array:
+                       smooth_start: int = 0, ramp: int = 0) -> jax.Array:
     """Turn the gradient on the pelvis's horizontal position into a rigid horizontal step of
     the whole body. grad ``[2, W, 262]`` (normalised) -> step ``[2, W, 262]``.
 
@@ -116,7 +119,10 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: floa
     that over its own std. The other entries keep their raw gradient. ``smooth_sigma`` (frames)
     smooths the step over time with a Gaussian (a symmetric positive operator, so still an ascent
     direction): the frames where a hip comes within tau and those where it does not would
-    otherwise get different steps, a jerk inside the clip.
+    otherwise get different steps, a jerk inside the clip. ``ramp`` (frames) scales the step by a
+    smoothstep from 0 at frame ``smooth_start`` (the first generated frame) to 1, so that the
+    step never moves the seam: it becomes a change of the velocities that the positions follow
+    (still an ascent direction: a non-negative diagonal scaling).
     """
     std_pos = stats.std[rep.POSITIONS].reshape(22, 3)
     std_vel = stats.std[rep.VELOCITIES].reshape(22, 3)
@@ -125,6 +131,9 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: floa
     metres = (g_pos[..., PELVIS, :] / std_pos[PELVIS]) * xz  # [2, W, 3] horizontal step in metres
     if smooth_sigma > 0:
         metres = jnp.einsum("fg,pgc->pfc", temporal_smoothing(grad.shape[-2], smooth_sigma, smooth_start), metres)
+    if ramp > 0:
+        s = np.clip((np.arange(grad.shape[-2]) - smooth_start) / ramp, 0.0, 1.0)
+        metres = metres * jnp.asarray(s * s * (3.0 - 2.0 * s), metres.dtype)[:, None]
     pos_step = metres[..., None, :] / std_pos  # every joint, [2, W, 22, 3]
     vel_metres = jnp.concatenate([metres[:, 1:] - metres[:, :-1], jnp.zeros_like(metres[:, :1])], axis=1)
     vel_step = vel_metres[..., None, :] / std_vel
@@ -141,4 +150,4 @@ def preconditioner(stats: rep.NormStats, observed: int, config: GuidanceConfig):
     """The step map ``grad [2, W, 262] -> step`` the config asks for (None: the raw gradient)."""
     if not config.rigid_guidance:
         return None
-    return lambda g: rigid_precondition(g, stats, config.guidance_smooth, observed)
+    return lambda g: rigid_precondition(g, stats, config.guidance_smooth, observed, config.guidance_ramp)

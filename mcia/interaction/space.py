@@ -47,9 +47,9 @@ class SpaceConfig:
     sampler: smp.SamplerConfig = smp.SamplerConfig()
     guidance: GuidanceConfig = GuidanceConfig()
     # Frames over which a clip's generated frames are blended onto its observed ones (0 = off;
-    # sampler.align_to_observed). The trained models reproduce an observed prefix only to ~0.1 m,
-    # so without it every clip seam jumps (docs/DECISIONS.md).
-    seam_blend: int = 30
+    # sampler.align_to_observed). Off: decoded from their velocities (SamplerConfig.decode), clips
+    # continue their prefix; blending hid the position channel's 0.1 m seam jump (docs/DECISIONS.md).
+    seam_blend: int = 0
 
     def __post_init__(self):
         if self.order not in ("sequential", "parallel"):

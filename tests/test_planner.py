@@ -273,6 +273,17 @@ def test_permute_observation_agrees_with_the_environment(real_states, env_setup)
         assert float(observed.recent[p, G.PERMUTED_ACTION[p, 0]]) == 1.0
 
 
+def test_observation_is_invariant_to_a_rigid_motion_of_the_scene(real_states, env_setup):
+    env, _, _, _ = env_setup
+    clips = env.config.episode_clips
+    motion = rep.CanonicalFrame(jnp.float32(1.1), jnp.asarray([3.0, 0.0, -2.0], jnp.float32))
+    observe = jax.jit(lambda s: E.observe(s, clips))
+    for obs, state in real_states:
+        moved = state._replace(window=rep.features_to_world(state.window, motion))
+        assert np.abs(np.asarray(moved.window) - np.asarray(state.window)).max() > 1.0  # really moved
+        assert_trees_close(observe(moved), obs, rtol=1e-4, atol=1e-4)
+
+
 # =========================================================================== GAE
 
 

@@ -53,8 +53,9 @@ def test_seam_curve_end_to_end(tmp_path, capsys):
         assert len(r["seam_jerk_window"]) == 7
         # Real held-out dancers continue themselves: a pelvis step of a few cm, a smooth seam.
         assert 0.002 < r["data_seam_jump_m"] < 0.05 and r["data_seam_jerk_peak"] < 4 * r["data_mean_jerk"]
-        # An untrained model does not continue anything.
-        assert r["seam_jump_m"] > 3 * r["data_seam_jump_m"]
+        # An untrained model does not continue anything: decoded from its velocities the pelvis
+        # starts where the prefix ends, but the motion stops (a seam jerk far above the data's).
+        assert r["seam_jerk_peak"] > 3 * r["data_seam_jerk_peak"], (r["seam_jerk_peak"], r["data_seam_jerk_peak"])
     assert (out / "seam_curve.csv").read_text().splitlines()[0].startswith("model,step,ddim_steps,kind")
     capsys.readouterr()
     seam_curve.main(argv)  # measured already: skipped, the results kept

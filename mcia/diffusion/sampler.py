@@ -254,7 +254,7 @@ def integrate_velocities(x0: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStat
     diffs = jnp.concatenate([new_pos[:, 1:] - new_pos[:, :-1], vel[:, -1:]], axis=1)
     new_vel = jnp.where((t >= h[:, None, None, None]) & (t < f - 1), diffs, vel)
     out = x.at[..., rep.POSITIONS].set(new_pos.reshape(2, f, -1)).at[..., rep.VELOCITIES].set(new_vel.reshape(2, f, -1))
-    return rep.normalize(out, stats)
+    return jnp.where(frames[..., None] > 0, x0, rep.normalize(out, stats))  # observed frames bit for bit
 
 
 def window_decoder(mask: jnp.ndarray, stats: rep.NormStats | None, config: SamplerConfig) -> Callable | None:

@@ -16,7 +16,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcia import representation as rep
 from mcia.diffusion.net import make_net
 from mcia.interaction import groups as G
 from mcia.interaction import scene as SC

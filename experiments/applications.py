@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia import viz
-from mcia.cli import parse_config, run_main
+from mcia.cli import parse_config, run_main, recorded
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import episodes as EV
@@ -221,7 +221,7 @@ def main(argv: list[str] | None = None) -> dict:
              f"to {config.max_characters} (metrics over the frames each character is in the scene). Columns as in "
              f"Table 1; dance reference statistics: {ref_where}."] + notes
     (out / "table2.md").write_text(table_markdown(rows, notes))
-    (out / "table2.json").write_text(json.dumps({"rows": rows, "config": dataclasses.asdict(config)}, indent=2))
+    (out / "table2.json").write_text(json.dumps({"rows": rows, "config": recorded(config)}, indent=2))
     print((out / "table2.md").read_text())
     summary = {"seconds_per_seed": timing, "seeds": config.seeds, "out": str(out)}
     print(json.dumps(summary))

@@ -35,7 +35,7 @@ import jax
 import numpy as np
 
 from mcia import sharding, viz
-from mcia.cli import parse_config, run_main
+from mcia.cli import parse_config, run_main, recorded
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import episodes as EV
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> dict:
     reference_summary = {k: float(ref[k]) for k in REF.SCALARS}
     (out / "table1.json").write_text(json.dumps({"rows": rows, "claims": claims, "reference": reference_summary,
                                                  "reference_source": ref_where,
-                                                 "config": dataclasses.asdict(config)}, indent=2))
+                                                 "config": recorded(config)}, indent=2))
     plot_outputs(results, out, data_jerk, n_plot)
     summary = {"seconds_per_seed": timing, "seeds": config.seeds, "devices": sharding.mesh_size(mesh) if mesh else 1,
                "total_s": round(time.time() - t_start, 1), "out": str(out)}

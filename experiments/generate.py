@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from mcia import representation as rep
 from mcia import viewer, viz
-from mcia.cli import parse_config, run_main
+from mcia.cli import parse_config, run_main, recorded
 from mcia.data import gltf
 from mcia.data.export import write_partners_json, write_smpl_bvh
 from mcia.data.skeleton import FPS
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> dict:
     key_frames = [max(0, seam - 20), max(0, seam - 10), seam, min(world.shape[1] - 1, seam + 10),
                   min(world.shape[1] - 1, seam + 25)]
     viz.keyframe_figure(world, out / "transition_keyframes.png", key_frames, groups=groups)
-    (out / "metrics.json").write_text(json.dumps({**metrics, "config": dataclasses.asdict(config)}, indent=2))
+    (out / "metrics.json").write_text(json.dumps({**metrics, "config": recorded(config)}, indent=2))
     print(json.dumps(metrics))
     return metrics
 

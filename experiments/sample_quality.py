@@ -39,7 +39,7 @@ import numpy as np
 
 from mcia import representation as rep
 from mcia import viz
-from mcia.cli import parse_config, run_main
+from mcia.cli import parse_config, run_main, recorded
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     record = {
         **result,
-        "config": dataclasses.asdict(config),
+        "config": recorded(config),
         "model": str(model_path),
         "data": data_info,
         "reference_bone_lengths_m": np.round(np.asarray(references), 4).tolist(),

@@ -21,6 +21,7 @@ import re
 import sys
 import types
 import typing
+from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, TypeVar
 
 T = TypeVar("T")
@@ -217,6 +218,29 @@ def config_from_dict(cls: type[T], values: dict) -> T:
             v = tuple(v)
         kwargs[f.name] = v
     return cls(**kwargs)
+
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _portable(value):
+    """An absolute path inside the repository -> relative to its root; anything else unchanged."""
+    if isinstance(value, str) and value.startswith("/"):
+        try:
+            return str(Path(value).resolve().relative_to(REPO_ROOT))
+        except ValueError:
+            return value
+    if isinstance(value, dict):
+        return {k: _portable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_portable(v) for v in value)
+    return value
+
+
+def recorded(config) -> dict:
+    """``dataclasses.asdict(config)`` for a results file: absolute paths inside the repository are
+    written relative to its root, so the file reads the same in any clone."""
+    return _portable(dataclasses.asdict(config))
 
 
 def run_main(main: Callable[[], Any]) -> None:

@@ -154,3 +154,14 @@ def test_the_jax_floor_is_what_the_dependencies_need():
     from jax.sharding import AxisType  # what mcia.sharding needs
 
     assert AxisType.Auto is not None
+
+
+def test_recorded_config_writes_repository_paths_relative():
+    from mcia.cli import REPO_ROOT, recorded
+    from experiments.evaluate import EvaluateConfig
+
+    config = EvaluateConfig(out="/elsewhere/table1", model=str(REPO_ROOT / "mcia" / "assets" / "salsa" / "model.msgpack"))
+    record = recorded(config)
+    assert record["model"] == "mcia/assets/salsa/model.msgpack"
+    assert record["out"] == "/elsewhere/table1"  # outside the repository: kept as given
+    assert record["characters"] == config.characters and record["seeds"] == config.seeds

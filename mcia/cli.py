@@ -24,6 +24,8 @@ import typing
 from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, TypeVar
 
+from mcia.data.fetch import REPO_ROOT  # stdlib only: the one definition of the repository root
+
 T = TypeVar("T")
 
 
@@ -218,9 +220,6 @@ def config_from_dict(cls: type[T], values: dict) -> T:
             v = tuple(v)
         kwargs[f.name] = v
     return cls(**kwargs)
-
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def _portable(value):

@@ -25,6 +25,7 @@ import numpy as np
 
 from mcia import representation as rep
 from mcia.data.skeleton import FPS, PELVIS
+from mcia.diffusion.sampler import smoothstep_fade
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,8 +133,7 @@ def rigid_precondition(grad: jax.Array, stats: rep.NormStats, smooth_sigma: floa
     if smooth_sigma > 0:
         metres = jnp.einsum("fg,pgc->pfc", temporal_smoothing(grad.shape[-2], smooth_sigma, smooth_start), metres)
     if ramp > 0:
-        s = np.clip((np.arange(grad.shape[-2]) - smooth_start) / ramp, 0.0, 1.0)
-        metres = metres * jnp.asarray(s * s * (3.0 - 2.0 * s), metres.dtype)[:, None]
+        metres = metres * (1.0 - smoothstep_fade(grad.shape[-2], smooth_start, ramp))[:, None]
     pos_step = metres[..., None, :] / std_pos  # every joint, [2, W, 22, 3]
     vel_metres = jnp.concatenate([metres[:, 1:] - metres[:, :-1], jnp.zeros_like(metres[:, :1])], axis=1)
     vel_step = vel_metres[..., None, :] / std_vel

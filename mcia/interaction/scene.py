@@ -139,25 +139,27 @@ def unit_recent(scene: Scene) -> jax.Array:
     """Each unit's last K re-groupings, newest first, as action indices in the unit's current
     slot order, read from the characters' memory; a partner outside the unit counts as none;
     -1 where a member has no memory yet. -> ``[U, K]``."""
-    mem = jnp.swapaxes(scene.memory[scene.units], 1, 2)  # [U, K, 4] global slots
-    local = jnp.full(mem.shape, -1, jnp.int32)
-    for k in range(4):
-        local = jnp.where(mem == scene.units[:, None, k : k + 1], k, local)
-    match = (local[:, :, None, :] == jnp.asarray(G.PARTNER)[None, None]).all(axis=-1)  # [U, K, 10]
+    mem = scene.memory[scene.units]  # [U, 4, K] global slots
+    match = jax.vmap(lambda m: grouping_match(m, scene.units), in_axes=2, out_axes=1)(mem)  # [U, K, 10]
+    mem = jnp.swapaxes(mem, 1, 2)  # [U, K, 4]
     undefined = (mem == NO_MEMORY).any(axis=-1) | ~match.any(axis=-1)
     return jnp.where(undefined, -1, jnp.argmax(match, axis=-1)).astype(jnp.int32)
+
+
+def grouping_match(mates: jax.Array, units: jax.Array) -> jax.Array:
+    """Which re-grouping each unit's members' mates make: mates ``[U, 4]`` the global slot each
+    member is grouped with (anything outside the unit: none), units ``[U, 4]``. -> ``[U, 10]``
+    bool, at most one True per unit."""
+    local = jnp.full(units.shape, -1, jnp.int32)
+    for k in range(4):
+        local = jnp.where(mates == units[:, k : k + 1], k, local)
+    return (local[:, None, :] == jnp.asarray(G.PARTNER)[None]).all(axis=-1)
 
 
 def unit_actions(partner: jax.Array, units: jax.Array) -> jax.Array:
     """Each unit's current re-grouping from the scene's partner table. partner ``[C]``,
     units ``[U, 4]`` -> ``[U]`` action indices; a partner outside the unit counts as none."""
-    local = jnp.full(units.shape, -1, jnp.int32)
-    p = partner[units]  # [U, 4] slot indices
-    for k in range(4):
-        local = jnp.where(p == units[:, k : k + 1], k, local)
-    table = jnp.asarray(G.PARTNER)  # [10, 4]
-    match = (local[:, None, :] == table[None]).all(axis=-1)  # [U, 10]
-    return jnp.argmax(match, axis=-1).astype(jnp.int32)
+    return jnp.argmax(grouping_match(partner[units], units), axis=-1).astype(jnp.int32)
 
 
 def apply_actions(partner: jax.Array, units: jax.Array, actions: jax.Array) -> jax.Array:

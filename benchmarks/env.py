@@ -1,6 +1,14 @@
-"""Speed of the planner's environment and of scene clips on this CPU.
+"""Speed of the planner's environment and of scene clips on this CPU: the paper's configuration
+beside the default one.
 
-    python -m benchmarks.env [--model PATH] [--envs 1 8 32] [--characters 4 16 64] [--ddim-steps 20]
+    python -m benchmarks.env [--model PATH] [--envs 8] [--characters 16 64] [--ddim-steps 4] [--no-paper]
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python -m benchmarks.env --devices 2
+
+Two interaction spaces run side by side on the same inputs: the paper's configuration
+(``space.PAPER_SPACE``: groups one after another, every unit's four group slots computed, 20 DDIM
+steps) and ``--space`` (default: ``SpaceConfig()``, what the environment, the evaluation and
+generation use). ``--no-paper`` times only the second. ``--devices N`` splits the environments
+and a scene's units over N devices (on a CPU: one XLA host device per core, forced as above).
 
 The model: ``--model`` when given; else the built-in one (``pretrained.DEFAULT_MODEL_PATH``)
 when installed; else ``--fallback-model`` (``runs/salsa_w256/model.msgpack``, the salsa training
@@ -11,14 +19,17 @@ Environment: ``reset``'s bank is drawn with ``env.generate_bank`` (``--bank`` wi
 ``r_smooth``'s sigma^2 is ``env.data_seam_sigma2`` on a few real windows (the cached duet
 dataset; a constant when the data is missing). For each batch size, ``jit(vmap(env.step))`` is
 compiled ahead of time (its compile time reported apart), run once to warm up, then timed over
-``--timed-steps`` steps (a step slower than ``LONG_S`` is its own average: no more are run).
+``--timed-steps`` steps under random re-groupings (a step slower than ``LONG_S`` is its own
+average: no more are run).
 
 Scene clip: a scene of N characters whose windows are bank windows placed on the start grid
 (everyone observed), one ``jit(scene.scene_clip)`` under random re-groupings, compiled ahead,
 warmed up and timed the same way.
 
-Prints, last, one JSON line: ``env_steps_per_s_<B>`` for each batch size, ``scene_clip_s_<N>``
-for each scene size, their compile seconds, the model used and the DDIM steps.
+Prints, last, one JSON line: for the default space ``env_steps_per_s_<B>`` and ``scene_clip_s_<N>``
+(their compile seconds beside), ``realtime_factor_<N>`` (seconds of motion a clip makes per
+second of wall time); for the paper's the same keys prefixed ``paper_``; and ``speedup_env_<B>``,
+``speedup_scene_<N>`` (paper time / default time), the model used and both spaces' settings.
 """
 
 from __future__ import annotations
@@ -31,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from mcia.data.dataset import cache_field, source_field
-from mcia.interaction.space import SpaceConfig
+from mcia.data.skeleton import FPS
+from mcia.interaction.space import PAPER_SPACE, SpaceConfig
 
 LONG_S = 20.0  # a call this slow is timed once: repeating it only costs minutes
 SIGMA2_FALLBACK = 1.0e3  # (m/s^2)^2, when no real window is at hand (timings do not depend on it)
@@ -43,16 +55,18 @@ class BenchConfig:
 
     model: str = ""  # a model.msgpack; empty: built-in, else fallback_model, else random
     fallback_model: str = "runs/salsa_w256/model.msgpack"  # used when there is no built-in model
-    envs: tuple[int, ...] = (1, 8, 32)  # environment batch sizes
-    characters: tuple[int, ...] = (4, 16, 64)  # scene sizes
-    timed_steps: int = 2  # timed environment steps per batch size (after one warm-up step)
-    scene_repeats: int = 1  # timed scene clips per size (after one warm-up clip)
-    space: SpaceConfig = SpaceConfig()  # the interaction space (generation's: 20 DDIM steps)
+    envs: tuple[int, ...] = (8,)  # environment batch sizes
+    characters: tuple[int, ...] = (16, 64)  # scene sizes
+    timed_steps: int = 3  # timed environment steps per batch size (after one warm-up step)
+    scene_repeats: int = 2  # timed scene clips per size (after one warm-up clip)
+    space: SpaceConfig = SpaceConfig()  # the interaction space timed (the default one)
+    paper: bool = True  # also time the paper's configuration (space.PAPER_SPACE) on the same inputs
     bank: int = 8  # first-clip windows of the environment
     data: str = source_field()  # source data for the sigma^2 of r_smooth
     cache: str = cache_field()  # dataset cache directory
     sigma_windows: int = 32  # real windows sigma^2 is measured on
     seed: int = 0  # PRNG seed (same seed, same result)
+    devices: int = 1  # devices the environments and a scene's units are split over (0: all available)
 
 
 def choose_model(config: BenchConfig):
@@ -100,14 +114,18 @@ def timed_calls(fn, repeats: int) -> tuple[float, int]:
     return float(np.mean(times)), repeats
 
 
-def env_point(env, params, batch: int, config: BenchConfig) -> dict:
-    """Compile and time ``jit(vmap(env.step))`` over ``batch`` environments."""
+def env_point(env, params, batch: int, config: BenchConfig, mesh=None) -> dict:
+    """Compile and time ``jit(vmap(env.step))`` over ``batch`` environments (split over ``mesh``)."""
     import jax
     import jax.numpy as jnp
+
+    from mcia import sharding
 
     key = jax.random.PRNGKey(config.seed)
     k_reset, k_run = jax.random.split(key)
     _, states = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(k_reset, batch), params)
+    if mesh is not None:
+        states = sharding.shard_batch(states, mesh)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     actions = jnp.zeros((batch,), jnp.int32)
     keys = jax.random.split(k_run, batch)
@@ -144,8 +162,8 @@ def placed_scene(characters: int, bank, space, seed: int):
     return scene._replace(window=window, observed=scene.real)
 
 
-def scene_point(net, bank, characters: int, space, config: BenchConfig) -> dict:
-    """Compile and time one ``jit(scene_clip)`` for a scene of ``characters``."""
+def scene_point(net, bank, characters: int, space, config: BenchConfig, mesh=None) -> dict:
+    """Compile and time one ``jit(scene_clip)`` for a scene of ``characters`` (units over ``mesh``)."""
     import jax
 
     from mcia.interaction import scene as SC
@@ -153,7 +171,7 @@ def scene_point(net, bank, characters: int, space, config: BenchConfig) -> dict:
     scene = placed_scene(characters, bank, space, config.seed)
     key = jax.random.PRNGKey(config.seed + characters)
     actions = SC.random_policy(key, scene)
-    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(n, k, s, a, space))
+    clip = jax.jit(lambda n, k, s, a: SC.scene_clip(n, k, s, a, space, mesh=mesh))
     t = time.perf_counter()
     compiled = clip.lower(net, key, scene, actions).compile()
     compile_s = time.perf_counter() - t
@@ -173,12 +191,17 @@ def main(argv: list[str] | None = None) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from mcia import sharding
     from mcia.interaction import env as E
     from mcia.interaction import scene as SC
 
+    mesh = sharding.make_mesh(config.devices or None)
+    for batch in config.envs:
+        sharding.check_divisible(batch, mesh, "--envs")
+    mesh = mesh if sharding.mesh_size(mesh) > 1 else None
     name, model = choose_model(config)
     print(f"model: {name} (width {model.config.width}, {model.config.blocks} blocks); "
-          f"device: {jax.devices()[0].platform}", flush=True)
+          f"device: {jax.devices()[0].platform} x{sharding.mesh_size(mesh)}", flush=True)
     net = model.net()
     space = config.space
     if space.window > model.config.max_frames:
@@ -192,33 +215,48 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"bank: {config.bank} windows in {bank_s:.1f} s (compile included); r_smooth sigma^2 {sigma2:.4g} "
           f"from {sigma_source}", flush=True)
     params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(sigma2))
-    env = E.InteractionEnv(E.EnvConfig(space=space, pair_distance=SC.PAIR_SPACING))
-
+    spaces = {"": space, **({"paper_": PAPER_SPACE} if config.paper else {})}
     result: dict = {}
-    for batch in config.envs:
-        point = env_point(env, params, batch, config)
-        print(f"env x{batch}: compile {point['compile_s']} s, {point['step_s']} s a step "
-              f"({point['steps_timed']} timed), {point['env_steps_per_s']} env steps/s", flush=True)
-        result[f"env_steps_per_s_{batch}"] = point["env_steps_per_s"]
-        result[f"env_compile_s_{batch}"] = point["compile_s"]
-    for n in config.characters:
-        point = scene_point(net, bank, n, space, config)
-        print(f"scene N={n} ({point['units']} units): compile {point['compile_s']} s, one clip {point['clip_s']} s "
-              f"({point['clips_timed']} timed)", flush=True)
-        result[f"scene_clip_s_{n}"] = point["clip_s"]
-        result[f"scene_compile_s_{n}"] = point["compile_s"]
+    for prefix, sp in spaces.items():
+        name_of = "paper configuration" if prefix else "default"
+        print(f"{name_of}: {sp.order} order, {sp.layout} layout, {sp.sampler.num_steps} DDIM steps", flush=True)
+        env = E.InteractionEnv(E.EnvConfig(space=sp, pair_distance=SC.PAIR_SPACING))
+        for batch in config.envs:
+            point = env_point(env, params, batch, config, mesh)
+            print(f"  env x{batch}: compile {point['compile_s']} s, {point['step_s']} s a step "
+                  f"({point['steps_timed']} timed), {point['env_steps_per_s']} env steps/s", flush=True)
+            result[f"{prefix}env_steps_per_s_{batch}"] = point["env_steps_per_s"]
+            result[f"{prefix}env_compile_s_{batch}"] = point["compile_s"]
+        for n in config.characters:
+            point = scene_point(net, bank, n, sp, config, mesh)
+            factor = round(sp.new / FPS / point["clip_s"], 3)
+            print(f"  scene N={n} ({point['units']} units): compile {point['compile_s']} s, one clip {point['clip_s']} s "
+                  f"({point['clips_timed']} timed): {factor}x real time", flush=True)
+            result[f"{prefix}scene_clip_s_{n}"] = point["clip_s"]
+            result[f"{prefix}scene_compile_s_{n}"] = point["compile_s"]
+            result[f"{prefix}realtime_factor_{n}"] = factor
+    if config.paper:
+        for batch in config.envs:
+            result[f"speedup_env_{batch}"] = round(result[f"env_steps_per_s_{batch}"]
+                                                   / result[f"paper_env_steps_per_s_{batch}"], 2)
+        for n in config.characters:
+            result[f"speedup_scene_{n}"] = round(result[f"paper_scene_clip_s_{n}"] / result[f"scene_clip_s_{n}"], 2)
     if 16 in config.characters and 64 in config.characters:
         result["scene_clip_ratio_64_16"] = round(result["scene_clip_s_64"] / result["scene_clip_s_16"], 2)
     result.update({
         "model": name,
         "ddim_steps": space.sampler.num_steps,
         "order": space.order,
+        "layout": space.layout,
+        **({"paper_ddim_steps": PAPER_SPACE.sampler.num_steps, "paper_order": PAPER_SPACE.order,
+            "paper_layout": PAPER_SPACE.layout} if config.paper else {}),
         "window": space.window,
         "observed": space.observed,
         "bank": config.bank,
         "bank_s": round(bank_s, 2),
         "smooth_sigma2": round(float(sigma2), 4),
         "device": jax.devices()[0].platform,
+        "devices": sharding.mesh_size(mesh),
     })
     print(json.dumps(result))
     return result

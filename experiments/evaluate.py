@@ -19,6 +19,12 @@ side, otherwise it is "not shown". The realism and contact references (the data'
 Gaussians, capsule radii, mean jerk) are recomputed from the held-out data when it is present
 and checked against the model's shipped ``reference.npz``, which is used when it is not.
 
+``--versus-paper`` runs every (method, size) a second time in the paper's configuration
+(``space.PAPER_SPACE``: groups one after another, all group slots, 20 DDIM steps) on the same
+keys and compares each quality statistic of ``--space`` with it, paired (``versus_paper`` in the
+JSON, a table in the markdown): "better" or "worse" when the interval excludes 0, else "no
+difference shown".
+
 Writes ``table1.md``, ``table1.json`` (``{"rows": [...], "claims": [...]}``), ``hd_density.png``
 (paper Fig. 6), ``ts_curves.png`` (mean jerk around the seams, output and un-blended),
 ``transition_keyframes_*.png`` and prints, last, one JSON line with the seconds per seed.
@@ -45,7 +51,7 @@ from mcia.evaluation import stats as ST
 from mcia.evaluation.methods import METHODS, PAPER_TABLE1, Method, fmt, policy_for, run_method
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
-from mcia.interaction.space import SpaceConfig
+from mcia.interaction.space import PAPER_SPACE, SpaceConfig
 
 
 SLUGS = {"InterGen": "intergen", "InterGen†": "intergen_dagger", "Ours": "ours",
@@ -70,6 +76,7 @@ class EvaluateConfig:
     spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
     seed: int = 0  # PRNG seed of the episodes (the same keys for every method)
     devices: int = sharding.devices_field()  # devices the seeds are split over (0 = all available)
+    versus_paper: bool = False  # also run in space.PAPER_SPACE and compare every quality statistic, paired
 
     def __post_init__(self):
         unknown = sorted(set(self.methods) - set(METHODS))
@@ -92,7 +99,8 @@ def table_markdown(rows: list[dict], claims: list[dict]) -> list[str]:
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
-            f"| {r['method']} | {r['characters']} | {fmt(r['TS'])}{paper_cell(r['method'], 'TS')} | {fmt(r['TS_raw'])} | "
+            f"| {r['method']}{' [paper configuration]' if r.get('space') == 'paper' else ''} | {r['characters']} | "
+            f"{fmt(r['TS'])}{paper_cell(r['method'], 'TS')} | {fmt(r['TS_raw'])} | "
             f"{fmt(r['seam_jump_m'])} | {fmt(r['HD'], r['HD_std'])}{paper_cell(r['method'], 'HD')} | "
             f"{fmt(r['partner_hip_distance_m'])} | {100 * r['non_partner_close_share']:.2f} % | "
             f"{100 * r['contact_depth_share']:.2f} % | {fmt(r['foot_skating'], digits=4)} | {fmt(r['PFC'], digits=2)} | "
@@ -122,6 +130,22 @@ SEED_FIELDS = {"HD": "hip_distance", "non_partner_close_share": "close_share", "
                "foot_skating": "foot_skating"}
 
 
+def paired_entry(text: str, n: int, stat: str, ma, mb, direction: str, fid_reference: dict) -> dict:
+    """``stat`` of episode metrics ``ma`` against ``mb`` (the same seeds): its difference and paired
+    seed-bootstrap interval (``mcia.evaluation.stats``), as a claim "a <direction> b"."""
+    ma, mb = (jax.tree_util.tree_map(np.asarray, m) for m in (ma, mb))
+    if stat in ("TS", "TS_raw"):
+        field = "jerk_sum" if stat == "TS" else "raw_jerk_sum"
+        return ST.statistic_claim(text, n, EV.peak_jerk, (getattr(ma, field), ma.jerk_count),
+                                  (getattr(mb, field), mb.jerk_count), direction)
+    if stat.startswith("FID_"):
+        name = next(k for k in R.FEATURE_SETS if k[0] == stat[-1])
+        ref = fid_reference[name]
+        return ST.statistic_claim(text, n, lambda c, t, o: EV.pooled_fid(c, t, o, ref), tuple(getattr(ma, name)),
+                                  tuple(getattr(mb, name)), direction, resamples=FID_RESAMPLES)
+    return ST.claim(text, n, getattr(ma, SEED_FIELDS[stat]), getattr(mb, SEED_FIELDS[stat]), direction)
+
+
 def claim_entries(results: dict, n: int, fid_reference: dict) -> list[dict]:
     """Every claim of ``CLAIMS`` whose two methods ran at size ``n``: the statistic's difference and
     its paired seed-bootstrap interval (``mcia.evaluation.stats``)."""
@@ -129,20 +153,41 @@ def claim_entries(results: dict, n: int, fid_reference: dict) -> list[dict]:
     for text, stat, a, b, direction in CLAIMS:
         if (a, n) not in results or (b, n) not in results or (stat.startswith("FID_") and not fid_reference):
             continue  # a method did not run, or no FID reference (no FIDs in the rows either)
-        ma, mb = (jax.tree_util.tree_map(np.asarray, results[(m, n)][0]) for m in (a, b))
-        if stat in ("TS", "TS_raw"):
-            field = "jerk_sum" if stat == "TS" else "raw_jerk_sum"
-            entry = ST.statistic_claim(text, n, EV.peak_jerk, (getattr(ma, field), ma.jerk_count),
-                                       (getattr(mb, field), mb.jerk_count), direction)
-        elif stat.startswith("FID_"):
-            name = next(k for k in R.FEATURE_SETS if k[0] == stat[-1])
-            ref = fid_reference[name]
-            entry = ST.statistic_claim(text, n, lambda c, t, o: EV.pooled_fid(c, t, o, ref), tuple(getattr(ma, name)),
-                                       tuple(getattr(mb, name)), direction, resamples=FID_RESAMPLES)
-        else:
-            entry = ST.claim(text, n, getattr(ma, SEED_FIELDS[stat]), getattr(mb, SEED_FIELDS[stat]), direction)
+        out.append(paired_entry(text, n, stat, results[(a, n)][0], results[(b, n)][0], direction, fid_reference))
+    return out
+
+
+# Quality statistics compared with the paper's configuration (all lower-is-better).
+VERSUS_PAPER_STATS = ("TS", "TS_raw", "non_partner_close_share", "contact_depth_share", "foot_skating",
+                      "FID_k", "FID_g", "FID_i")
+
+
+def versus_paper_entries(method: str, n: int, ours, paper, fid_reference: dict) -> list[dict]:
+    """Each of ``VERSUS_PAPER_STATS``: this space's value minus the paper configuration's, paired over
+    the seeds, with ``verdict`` "better" / "worse" (the interval excludes 0) or "no difference shown"."""
+    out = []
+    for stat in VERSUS_PAPER_STATS:
+        if stat.startswith("FID_") and not fid_reference:
+            continue
+        entry = paired_entry(f"{stat}({method}) vs the paper's configuration", n, stat, ours, paper, "less",
+                             fid_reference)
+        lo, hi = entry["ci95"]
+        entry.update(method=method, statistic=stat,
+                     verdict="better" if hi < 0 else "worse" if lo > 0 else "no difference shown")
         out.append(entry)
     return out
+
+
+def versus_paper_markdown(entries: list[dict], space: SpaceConfig) -> list[str]:
+    lines = ["", f"## This space ({space.order} order, {space.layout} layout, {space.sampler.num_steps} DDIM steps) "
+             f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.sampler.num_steps} steps)",
+             "", "Difference = this space − the paper's, on the same seeds (lower is better for every statistic).", "",
+             "| method | N | statistic | difference | 95 % interval | verdict |", "|---|---|---|---|---|---|"]
+    for e in entries:
+        lo, hi = e["ci95"]
+        lines.append(f"| {e['method']} | {e['characters']} | {e['statistic']} | {e['difference']:+.4g} | "
+                     f"[{lo:+.4g}, {hi:+.4g}] | {e['verdict']} |")
+    return lines
 
 
 def plot_outputs(results: dict, out: Path, data_jerk: float, n_plot: int) -> None:
@@ -190,7 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, results, timing, modes = [], {}, {}, {}
+    rows, results, timing, modes, versus = [], {}, {}, {}, []
     n_plot = max(config.characters)
     for n in config.characters:
         for method in config.methods:
@@ -215,6 +260,17 @@ def main(argv: list[str] | None = None) -> dict:
             if episodes is not None:
                 viz.transition_keyframes(episodes, method, out / f"transition_keyframes_{SLUGS[method]}.png")
             del episodes
+            if config.versus_paper:
+                paper, _, compile_s, run_s = run_method(net, method, n, config.clips, PAPER_SPACE, config.spacing,
+                                                        policy, keys, mesh, False, radii=ref["bone_radii"])
+                rows.append({"method": method, "characters": n, "space": "paper",
+                             **EV.summarize(paper, data_jerk, fid_reference)})
+                timing.setdefault(f"{method} (paper configuration)", {})[str(n)] = round(run_s / config.seeds, 3)
+                versus.extend(versus_paper_entries(method, n, metrics, paper, fid_reference))
+                print(f"{'':22s} paper configuration: " + ", ".join(
+                    f"{e['statistic']} {e['difference']:+.4g} [{e['ci95'][0]:+.4g}, {e['ci95'][1]:+.4g}] {e['verdict']}"
+                    for e in versus if e["method"] == method and e["characters"] == n) +
+                      f" ({run_s:.1f} s run)", flush=True)
     claims = [c for n in config.characters for c in claim_entries(results, n, fid_reference)]
     notes = [f"Seeds {config.seeds} (the same keys for every method), {config.clips} clips an episode "
              f"({config.clips - 1} transitions per character), {config.space.sampler.num_steps} DDIM steps, model "
@@ -235,10 +291,14 @@ def main(argv: list[str] | None = None) -> dict:
              ""] + reference_notes(ref, ref_where)
     modes_line = ", ".join(f"{m} N={n}: {k}" for (m, n), k in sorted(modes.items()))
     notes += ["", f"Hip-distance density modes (the paper: two for Ours, partners and others): {modes_line}."]
-    text = "\n".join(["# Table 1: scene methods", ""] + table_markdown(rows, claims) + [""] + notes) + "\n"
+    body = table_markdown(rows, claims)
+    if versus:
+        body += versus_paper_markdown(versus, config.space)
+    text = "\n".join(["# Table 1: scene methods", ""] + body + [""] + notes) + "\n"
     (out / "table1.md").write_text(text)
     reference_summary = {k: float(ref[k]) for k in REF.SCALARS}
-    (out / "table1.json").write_text(json.dumps({"rows": rows, "claims": claims, "reference": reference_summary,
+    (out / "table1.json").write_text(json.dumps({"rows": rows, "claims": claims, "versus_paper": versus,
+                                                 "reference": reference_summary,
                                                  "reference_source": ref_where,
                                                  "config": recorded(config)}, indent=2))
     plot_outputs(results, out, data_jerk, n_plot)

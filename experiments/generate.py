@@ -10,13 +10,17 @@ character, an animation (``--video gif|mp4|none``) with each current pair in its
 key-frame figure of a transition, and prints, last, one JSON line with
 ``characters``, ``frames``, ``hip_distance_m``, ``non_partner_close_share``, ``transitions``
 (pairs formed that did not dance together in the clip before), ``distinct_partners_mean`` (over
-the characters, how many different partners each had over the whole scene) and ``seconds``.
+the characters, how many different partners each had over the whole scene), ``seconds`` (all
+of it, compilation included), ``seconds_per_clip`` and ``realtime_factor`` (the clips after the
+first, compiled ahead: seconds of motion per second of wall time), ``rollout_compile_seconds`` and
+``peak_memory_mb`` (the process's peak resident memory).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -108,8 +112,13 @@ def main(argv: list[str] | None = None) -> dict:
         roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space,
                                                   progress=lambda i: bar.update(1),
                                                   reform_every=config.reform_every))
+        t_compile = time.time()
+        roll = roll.lower(net, k_roll, scene).compile()
+        compile_seconds = time.time() - t_compile
+        t_roll = time.time()
         scene, rest = roll(net, k_roll, scene)
         jax.block_until_ready(rest)
+        per_clip = (time.time() - t_roll) / (config.clips - 1)
         clips.append(rest)
     bar.close()
     positions = np.concatenate([np.asarray(c.positions) for c in clips])  # [T, C, w, 22, 3]
@@ -133,6 +142,10 @@ def main(argv: list[str] | None = None) -> dict:
         "distinct_partners_mean": round(float(distinct_partners(partner).mean()), 3),
         "seconds": round(seconds, 2),
     }
+    if config.clips > 1:  # the clips after the first, compiled ahead: what a clip costs once running
+        metrics.update(seconds_per_clip=round(per_clip, 3), rollout_compile_seconds=round(compile_seconds, 2),
+                       realtime_factor=round(space.new / FPS / per_clip, 3))
+    metrics["peak_memory_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "scene.npz", positions=world.astype(np.float32), partner=partner.astype(np.int32),

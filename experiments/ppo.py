@@ -1,6 +1,6 @@
 """Train the transition planner with PPO on the interaction space (the main job).
 
-    python -m experiments.ppo [--out runs/ppo] [--num-updates 40] [--model PATH] [--devices N] ...
+    python -m experiments.ppo [--out runs/ppo] [--num-updates 120] [--model PATH] [--devices N] ...
 
 Every setting of ``PPOConfig`` (``--lr``, ``--envs``, ``--rollout-steps``, ...), of the environment
 (``--episode-clips``, ``--pair-distance``, ...) and of its interaction space (``--ddim-steps``,

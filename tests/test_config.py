@@ -84,8 +84,10 @@ def test_a_setting_is_declared_once():
 def test_the_planner_defaults_are_the_measured_ones():
     ppo = importlib.import_module("experiments.ppo")
     assert ppo.MainConfig().ppo == PPOConfig()
-    assert (PPOConfig().lr, PPOConfig().ent_coef, PPOConfig().num_updates) == (3e-3, 0.003, 40)
-    assert EnvConfig().space.sampler.num_steps == 8 and SpaceConfig().sampler.num_steps == 20
+    assert (PPOConfig().lr, PPOConfig().ent_coef, PPOConfig().num_updates) == (3e-3, 0.003, 120)
+    # The planner acts in the default space: the paper's order, only real groups, 4 DDIM steps.
+    assert EnvConfig().space == SpaceConfig()
+    assert (SpaceConfig().order, SpaceConfig().layout, SpaceConfig().sampler.num_steps) == ("sequential", "packed", 4)
 
 
 @pytest.mark.parametrize("label, cls, aliases", _command_configs(), ids=[c[0] for c in _command_configs()])

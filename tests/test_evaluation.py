@@ -182,6 +182,30 @@ def test_entry_point_configs_refuse_bad_values_and_claims_read_the_rows():
     assert not any(e["claim"].startswith("TS(") for e in entries)  # InterGen† did not run
 
 
+def test_versus_paper_entries_give_better_worse_or_no_difference():
+    """The comparison with the paper's configuration: paired, lower is better, three verdicts."""
+    from experiments import evaluate
+
+    rng = np.random.default_rng(1)
+    frames = 4 * W_NEW
+
+    def metrics_of(gap):  # 8 seeds; 0 and 1 are NOT partners (0-2, 1-3): gap < 0.3 m makes them close
+        out = []
+        for _ in range(8):
+            g = gap + 0.02 * rng.random()
+            world = _static_bodies([(0, 0), (g, 0), (0, 3), (g, 3)], frames)
+            out.append(EV.episode_metrics(_clips(world), jnp.asarray(np.tile([2, 3, 0, 1], (4, 1))), jnp.ones(4), half=3))
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
+
+    far, near = metrics_of(1.0), metrics_of(0.1)
+    entries = {e["statistic"]: e for e in evaluate.versus_paper_entries("InterGen†", 4, far, near, {})}
+    assert set(entries) == set(evaluate.VERSUS_PAPER_STATS) - {"FID_k", "FID_g", "FID_i"}  # no FID reference
+    assert entries["non_partner_close_share"]["verdict"] == "better"
+    assert entries["foot_skating"]["verdict"] == "no difference shown"  # both stand still
+    back = {e["statistic"]: e for e in evaluate.versus_paper_entries("InterGen†", 4, near, far, {})}
+    assert back["non_partner_close_share"]["verdict"] == "worse" and back["non_partner_close_share"]["seeds"] == 8
+
+
 def test_raw_ts_of_a_clip_with_a_known_jump_equals_the_hand_value():
     frames = 3 * W_NEW
     world = _static_bodies([(0, 0), (1, 0)], frames)

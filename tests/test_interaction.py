@@ -425,6 +425,77 @@ def test_unit_clip_is_deterministic(net):
         assert np.abs(np.asarray(one.windows[:, H:]) - np.asarray(other.windows[:, H:])).max() > 1e-3
 
 
+# --------------------------------------------------------------------------- the packed layout
+
+# Four characters with no two at the social distance tau = 1 m (where J_hip's cap has a kink, a
+# float's difference could flip the gradient).
+PACK_PLACES = (([0, 0, 0], 0.0), ([0.7, 0, 0.1], 3.0), ([0.2, 0, 1.3], 1.0), ([1.1, 0, 0.9], 2.0))
+
+
+@functools.lru_cache(maxsize=None)
+def units_fn(config: S.SpaceConfig):
+    """Jitted ``(net, keys, history, real, actions, external) -> UnitClip`` over a unit axis."""
+    return jax.jit(lambda n, k, h, r, a, e: S.units_clip(n, k, h, r, a, e, config))
+
+
+def _units_inputs(u: int):
+    history = jnp.stack([unit_history(*PACK_PLACES) + jnp.float32(0.3 * i) * jnp.asarray(
+        np.eye(rep.FEATURE_DIM, dtype=np.float32)[0]) for i in range(u)])  # units differ (a position feature)
+    external = GD.Targets(jnp.full((u, 2, W, 2), 0.4), jnp.ones((u, 2)))
+    return jax.random.split(jax.random.PRNGKey(5), u), history, jnp.ones((u, 4)), external
+
+
+@pytest.mark.parametrize("blend", [0, NEW], ids=["no-blend", "blend"])
+def test_packed_layout_equals_all_slots_where_no_chunk_holds_two_groups_of_a_unit(net, blend):
+    """Only real groups generated, the same clips: one unit for every action, and three units
+    whose groups never share a chunk (at most three groups each, or four in every unit)."""
+    cfg = dataclasses.replace(CFG, seam_blend=blend)
+    slots_fn = units_fn(dataclasses.replace(cfg, layout="slots"))
+    packed_fn = units_fn(dataclasses.replace(cfg, layout="packed"))
+    cases = [(1, (a,)) for a in range(G.NUM_ACTIONS)] + [(3, (0, 1, 2)), (3, (3, 5, 8)), (3, (9, 9, 9)), (3, (2, 8, 0))]
+    for u, actions in cases:
+        keys, history, real, external = _units_inputs(u)
+        a = jnp.asarray(actions, jnp.int32)
+        want = slots_fn(net, keys, history, real, a, external)
+        got = packed_fn(net, keys, history, real, a, external)
+        assert_finite(got)
+        np.testing.assert_allclose(got.slot_windows, want.slot_windows, atol=5e-4, err_msg=str(actions))
+        np.testing.assert_allclose(got.raw_windows, want.raw_windows, atol=5e-4, err_msg=str(actions))
+
+
+def test_packed_layout_couples_only_a_unit_whose_3rd_and_4th_groups_share_a_chunk(net):
+    # Units 0 and 1 have four groups, unit 2 two. Chunks of U = 3 groups by (k, unit): the first
+    # groups, the second groups, then units 0 and 1's third groups with unit 0's fourth, then
+    # unit 1's fourth alone.
+    keys, history, real, external = _units_inputs(3)
+    a = jnp.asarray([9, 9, 0], jnp.int32)
+    cfg = dataclasses.replace(CFG, seam_blend=0)
+    want = units_fn(dataclasses.replace(cfg, layout="slots"))(net, keys, history, real, a, external)
+    got = units_fn(dataclasses.replace(cfg, layout="packed"))(net, keys, history, real, a, external)
+    diff = np.abs(np.asarray(got.slot_windows) - np.asarray(want.slot_windows)).max(axis=(2, 3, 4))  # [U, S]
+    np.testing.assert_allclose(diff[1:], 0.0, atol=5e-4)  # unit 1 (chunks 1-4 alone) and unit 2
+    np.testing.assert_allclose(diff[0, :2], 0.0, atol=5e-4)  # unit 0's first two groups
+    assert diff[0, 2:].max() > 1e-3  # its 3rd and 4th guided against each other's estimates
+
+
+def test_packed_layout_runs_the_network_only_on_real_groups():
+    """Network calls of a clip: one per DDIM step and chunk of U groups, ceil(groups / U) chunks."""
+    calls = []
+
+    def counting_apply(params, x, t, c):
+        jax.debug.callback(lambda b: calls.append(int(b)), x.shape[0])
+        return jnp.broadcast_to(params, x.shape)
+
+    counted = make_net(counting_apply, jnp.asarray(canonical_pair()), STATS01, 0, 1)
+    fn = units_fn(dataclasses.replace(CFG, layout="packed"))
+    for actions, groups in (((0, 0, 0), 6), ((3, 0, 0), 7), ((9, 9, 9), 12), ((9, 3, 1), 9)):
+        keys, history, real, external = _units_inputs(3)
+        calls.clear()
+        jax.block_until_ready(fn(counted, keys, history, real, jnp.asarray(actions, jnp.int32), external))
+        chunks = -(-groups // 3)
+        assert calls == [3] * (chunks * CFG.sampler.num_steps), (actions, calls)
+
+
 # =========================================================================== the environment
 
 SIGMA2 = 1e8  # the random tiny model's seam jerk D is ~1e7-1e8 (m/s^2)^2; keeps r_smooth well above 0

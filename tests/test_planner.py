@@ -284,6 +284,43 @@ def test_observation_is_invariant_to_a_rigid_motion_of_the_scene(real_states, en
         assert_trees_close(observe(moved), obs, rtol=1e-4, atol=1e-4)
 
 
+def test_policy_ignores_the_unit_heading(planner_setup, real_states):
+    """The unit frame's heading (the summed facings) is arbitrary for two couples facing each
+    other: the policy and value must not change when the whole observation turns about the
+    centroid (pelvis and facing rotated; velocity and poses are in each character's own frame)."""
+    network, params, _ = planner_setup
+    heads = jax.jit(lambda o: network.apply(params, o))
+    for obs, _ in real_states:
+        pi, value = heads(obs)
+        for angle in (0.3, np.pi / 2, np.pi):
+            c, s_ = np.cos(angle), np.sin(angle)
+            turn = jnp.asarray([[c, -s_], [s_, c]], jnp.float32)
+            turned = obs._replace(pelvis=obs.pelvis @ turn.T, facing=obs.facing @ turn.T)
+            assert np.abs(np.asarray(turned.pelvis - obs.pelvis)).max() > 0.05  # really turned
+            pi_t, value_t = heads(turned)
+            np.testing.assert_allclose(pi_t.logits, pi.logits, rtol=1e-4, atol=1e-4)
+            np.testing.assert_allclose(value_t, value, rtol=1e-4, atol=1e-4)
+
+
+def test_facing_couples_observation_does_not_flip(env_setup):
+    """Two couples facing each other: the summed facing is ~0 and its heading flips with a
+    centimetre of sway; the per-character features must not."""
+    env, _, _, _ = env_setup
+    clips = env.config.episode_clips
+    observe = jax.jit(lambda st: E.observe(st, clips))
+
+    def state_of(turn):
+        # A facing +Z, B 0.9 m in front facing A (turned by ``turn``); the same couple 3 m aside.
+        window = np.stack([character([x, 0.0, z], yaw, W, sway=0.02) for x in (0.0, 3.0)
+                           for z, yaw in ((0.0, 0.0), (0.9, np.pi + turn))])
+        return E.EnvState(jnp.asarray(window), jnp.int32(0), -jnp.ones(G.NOVELTY_WINDOW, jnp.int32), jnp.int32(1),
+                          jnp.float32(0))
+
+    a, b = observe(state_of(0.01)), observe(state_of(-0.01))
+    assert np.abs(np.asarray(a.pelvis - b.pelvis)).max() > 1.0  # the unit frame turned half round
+    np.testing.assert_allclose(a.characters, b.characters, atol=0.05)
+
+
 # =========================================================================== GAE
 
 

@@ -299,8 +299,18 @@ def denoise_step(
         x0 = align(x0)
     if guide_batch is not None:
         x0 = guide_batch(x0)
-    noise = jax.random.normal(key, x_t.shape, x_t.dtype) if config.eta > 0.0 else None
+    noise = window_noise(key, x_t.shape) if config.eta > 0.0 else None
     return ddim_step(schedule, x_t, x0, t, t_prev, config.eta, noise), x0
+
+
+def window_noise(key: jax.Array, shape: tuple[int, ...]) -> jnp.ndarray:
+    """Standard normal noise of ``shape [B, ...]`` from one key, or from ``[B]`` keys (raw
+    ``[B, 2]``), one per window: window b then gets what one key ``key[b]`` draws for a batch of
+    one, so a window batched with others is drawn as it would be alone."""
+    if jnp.ndim(key) == 2:
+        chex.assert_axis_dimension(key, 0, shape[0])
+        return jax.vmap(lambda k: jax.random.normal(k, shape[1:], jnp.float32))(key)
+    return jax.random.normal(key, shape, jnp.float32)
 
 
 class Denoised(NamedTuple):
@@ -316,15 +326,21 @@ def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfi
                  null_motion_type: int | None = None, guide_batch: Callable | None = None,
                  align: Callable | None = None, stats: rep.NormStats | None = None) -> Denoised:
     """The whole chain for a batch ``observed, mask [B, 2, F, 262]``: one ``lax.scan`` of
-    :func:`denoise_step` over the DDIM steps, from noise drawn with ``key``, and the final window
+    :func:`denoise_step` over the DDIM steps, from noise drawn with ``key`` (one key, or ``[B]``
+    keys: each window drawn as :func:`sample` draws it alone with its key), and the final window
     decoded as ``config.decode`` asks (``stats`` needed for "velocities"). Decoding only the final
     window, not every step's x0, is measured: decoded at every step, partners drift apart
     (unconditional median hip distance 0.98 m against the data's 0.72). -> :class:`Denoised`."""
     decode = window_decoder(jnp.broadcast_to(mask, observed.shape), stats, config)
     timesteps = ddim_timesteps(schedule.num_steps, config.num_steps)
     previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
-    noise_key, step_key = jax.random.split(key)
-    steps = (jnp.asarray(timesteps), jnp.asarray(previous), jax.random.split(step_key, config.num_steps))
+    if jnp.ndim(key) == 2:  # one key per window
+        noise_key, step_key = jnp.swapaxes(jax.vmap(jax.random.split)(key), 0, 1)
+        step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, config.num_steps))(step_key), 0, 1)
+    else:
+        noise_key, step_key = jax.random.split(key)
+        step_keys = jax.random.split(step_key, config.num_steps)
+    steps = (jnp.asarray(timesteps), jnp.asarray(previous), step_keys)
 
     def step(x_t, inputs):
         t, t_prev, k = inputs
@@ -332,7 +348,7 @@ def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfi
                                  null_motion_type, guide_batch, align)
         return x_prev, None
 
-    x_start = jax.random.normal(noise_key, observed.shape, jnp.float32)
+    x_start = window_noise(noise_key, observed.shape)
     x0, _ = jax.lax.scan(step, x_start, steps)
     raw = inpaint(x0, observed, mask)
     if decode is not None:

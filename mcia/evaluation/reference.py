@@ -160,6 +160,7 @@ def reference_for(model_path: str | Path, model, frames: int, data_dir: str = ""
                              "without the data they cannot be recomputed")
         return ref, f"shipped `{shipped.name}` ({ref['source']}; the data is not present)"
     windows, valid, source = data
+    source = Path(source).name  # the data set's folder name: results name no machine's paths
     ref = compute_reference(windows, valid, frames=frames, source=f"held-out windows of {source}")
     if shipped.is_file():
         stored = load_reference(shipped)

@@ -28,15 +28,14 @@ from mcia import representation as rep
 from mcia.data.skeleton import FPS, PELVIS
 from mcia.diffusion import sampler as smp
 from mcia.diffusion.net import Net
-from mcia.diffusion.sampler import SamplerConfig
 from mcia.interaction import groups as G
 from mcia.interaction.guidance import Targets
 from mcia.interaction.space import SpaceConfig, unit_clip
 
 SEAM_HALF = 5  # frames each side of the seam in r_smooth ("ten frames at the transition")
-# The planner's world: the interaction space at 8 DDIM steps (an update then costs ~8 s on two
-# cores; generation uses the sampler's 20). Table 1 judges the planner in this same space.
-PLANNING_SPACE = SpaceConfig(sampler=SamplerConfig(num_steps=8))
+# The planner's world is the default interaction space (generation's too); Table 1 judges the
+# planner in this same space.
+PLANNING_SPACE = SpaceConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,20 +80,37 @@ OBS_POSE_FRAMES = (-1, -6)  # frames of the last clip whose poses the observatio
 
 
 class Observation(NamedTuple):
-    """The unit's last clip in the unit's own frame (translation and rotation free)."""
+    """The unit's last clip, translation and rotation free.
 
-    pelvis: jax.Array  # [4, 2] horizontal pelvis position at the last frame (m)
-    facing: jax.Array  # [4, 2] horizontal facing direction at the last frame (unit)
-    velocity: jax.Array  # [4, 2] horizontal pelvis velocity over the last 5 frames (m/s)
-    poses: jax.Array  # [4, 66 * len(OBS_POSE_FRAMES)] pelvis-relative joints at OBS_POSE_FRAMES (m)
+    ``pelvis`` and ``facing`` are in the unit's frame (:func:`unit_frame`: its origin is the
+    pelvises' centroid, its heading that of the summed facings, which is arbitrary for two
+    couples facing each other); only heading-free functions of them are read: the distances,
+    facings and bearings between characters and each character's offset from the centroid in its
+    own frame (:attr:`characters`, the planner's pair features). ``velocity`` and ``poses`` are in
+    each character's own frame (its pelvis, its facing), so no feature depends on the unit heading.
+    """
+
+    pelvis: jax.Array  # [4, 2] horizontal pelvis position at the last frame, unit frame (m)
+    facing: jax.Array  # [4, 2] horizontal facing direction at the last frame, unit frame (unit)
+    velocity: jax.Array  # [4, 2] horizontal pelvis velocity over the last 5 frames, own frame (m/s)
+    poses: jax.Array  # [4, 66 * len(OBS_POSE_FRAMES)] pelvis-relative joints at OBS_POSE_FRAMES, own frame (m)
     partner: jax.Array  # [4, 4] 1 where two characters are partners now
     recent: jax.Array  # [10] how often each re-grouping was used in the novelty window
     progress: jax.Array  # [] t / episode_clips
 
     @property
     def characters(self) -> jax.Array:
-        """Every per-character feature side by side, ``[4, 6 + 66 * len(OBS_POSE_FRAMES)]``."""
-        return jnp.concatenate([self.pelvis, self.facing, self.velocity, self.poses], axis=-1)
+        """Every per-character feature side by side, each in the character's own frame: the
+        centroid's offset (m), the velocity and the poses. ``[4, 4 + 66 * len(OBS_POSE_FRAMES)]``."""
+        return jnp.concatenate([in_own_frame(-self.pelvis, self.facing), self.velocity, self.poses], axis=-1)
+
+
+def in_own_frame(vectors: jax.Array, facing: jax.Array) -> jax.Array:
+    """Horizontal ``vectors [..., 2]`` (x, z) in the frame of ``facing [..., 2]`` (unit, x z): the
+    components (sideways, forward), the same whatever common frame both were given in."""
+    side = facing[..., 1] * vectors[..., 0] - facing[..., 0] * vectors[..., 1]
+    forward = jnp.sum(facing * vectors, axis=-1)
+    return jnp.stack([side, forward], axis=-1)
 
 
 def seam_jerk_energy(positions: jax.Array, seam: int, half: int = SEAM_HALF) -> jax.Array:
@@ -122,8 +138,12 @@ def observe(state: EnvState, episode_clips: int) -> Observation:
     frame = unit_frame(pos[:, -1])
     local = rep.to_canonical(pos, frame)
     xz = jnp.array([0, 2])
-    velocity = (local[:, -1, PELVIS] - local[:, -6, PELVIS])[:, xz] * (float(FPS) / 5.0)
-    poses = [(local[:, f] - local[:, f, PELVIS:PELVIS + 1] * jnp.array([1.0, 0.0, 1.0])).reshape(4, -1)
+    # Each character's own frame: its pelvis and facing at the last frame.
+    own_facing = rep.facing_direction(pos[:, -1])  # [4, 3]
+    own = rep.CanonicalFrame(jnp.arctan2(own_facing[:, 0], own_facing[:, 2]), pos[:, -1, PELVIS])
+    mine = jax.vmap(rep.to_canonical)(pos, own)  # [4, W, 22, 3]
+    velocity = (mine[:, -1, PELVIS] - mine[:, -6, PELVIS])[:, xz] * (float(FPS) / 5.0)
+    poses = [(mine[:, f] - mine[:, f, PELVIS:PELVIS + 1] * jnp.array([1.0, 0.0, 1.0])).reshape(4, -1)
              for f in OBS_POSE_FRAMES]
     p = jnp.asarray(G.PARTNER)[state.action]
     partner = (p[:, None] == jnp.arange(4)[None, :]).astype(jnp.float32)

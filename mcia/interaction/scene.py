@@ -28,7 +28,7 @@ from mcia import sharding
 from mcia.interaction import groups as G
 from mcia.diffusion.net import Net
 from mcia.interaction.guidance import Targets, hips_xz
-from mcia.interaction.space import SpaceConfig, unit_clip
+from mcia.interaction.space import SpaceConfig, units_clip
 
 
 class Scene(NamedTuple):
@@ -187,7 +187,7 @@ def external_targets(window: jax.Array, real: jax.Array, units: jax.Array, confi
 
 def scene_clip(net: Net, key: jax.Array, scene: Scene, actions: jax.Array, config: SpaceConfig,
                frames: rep.CanonicalFrame | None = None, mesh=None) -> tuple[Scene, jax.Array, jax.Array]:
-    """The next clip of every unit (``vmap`` over units) under ``actions [U]``.
+    """The next clip of every unit (:func:`~mcia.interaction.space.units_clip`) under ``actions [U]``.
 
     frames: optional per-unit, per-slot canonical frames ``[U, 4]`` (placing a first clip).
     mesh: optional ``jax.sharding.Mesh`` (``mcia.sharding.make_mesh``) over which the units are
@@ -207,14 +207,10 @@ def scene_clip(net: Net, key: jax.Array, scene: Scene, actions: jax.Array, confi
                 external.valid)
     per_unit = sharding.constrain_batch(per_unit if frames is None else per_unit + (frames,), mesh)
 
-    def one(k, hist, real, obs, action, ext_hips, ext_valid, frame):
-        clip = unit_clip(net, k, hist, real, action, Targets(ext_hips, ext_valid), config, frames=frame, observe=obs)
-        return clip.windows, clip.raw_windows
-
-    if frames is None:
-        windows, raw = jax.vmap(lambda *a: one(*a, None))(*per_unit)
-    else:
-        windows, raw = jax.vmap(one)(*per_unit)
+    k, hist, real, obs, action, ext_hips, ext_valid = per_unit[:7]
+    clip = units_clip(net, k, hist, real, action, Targets(ext_hips, ext_valid), config,
+                      frames=None if frames is None else per_unit[7], observe=obs, mesh=mesh)
+    windows, raw = clip.windows, clip.raw_windows
     windows, raw = sharding.constrain_batch((windows, raw), mesh)  # [U, 4, W, 262] each
     slots = scene.units.reshape(-1)
     new_window = scene.window.at[slots].set(windows.reshape((-1,) + windows.shape[2:]))

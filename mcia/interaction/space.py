@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from mcia import representation as rep
+from mcia import sharding
 from mcia.data.skeleton import PELVIS
 from mcia.diffusion import sampler as smp
 from mcia.diffusion.net import Net
@@ -44,7 +45,13 @@ class SpaceConfig:
     observed: int = 10  # H: observed frames at the start of each window
     new: int = 30  # w: generated frames per clip (one second at 30 fps)
     order: Literal["sequential", "parallel"] = "sequential"  # the paper's group after group, or Jacobi
-    sampler: smp.SamplerConfig = smp.SamplerConfig()
+    # How a scene's groups are laid out for the network (sequential order): "slots" generates all
+    # four group slots of every unit (an unused slot's work is thrown away); "packed" only the real
+    # groups, U at a time (units_clip). The same clips wherever no unit has four groups.
+    layout: Literal["slots", "packed"] = "packed"
+    # 4 DDIM steps: 8x the paper configuration's environment rate; at N = 16 against it (16 seeds):
+    # TS, foot skating and FID_k better, FID_g and the non-partner close share worse (docs/DECISIONS.md)
+    sampler: smp.SamplerConfig = smp.SamplerConfig(num_steps=4)
     guidance: GuidanceConfig = GuidanceConfig()
     # Frames over which a clip's generated frames are blended onto its observed ones (0 = off;
     # sampler.align_to_observed). Off: decoded from their velocities (SamplerConfig.decode), clips
@@ -54,6 +61,8 @@ class SpaceConfig:
     def __post_init__(self):
         if self.order not in ("sequential", "parallel"):
             raise ValueError(f"SpaceConfig.order must be 'sequential' or 'parallel', got {self.order!r}")
+        if self.layout not in ("slots", "packed"):
+            raise ValueError(f"SpaceConfig.layout must be 'slots' or 'packed', got {self.layout!r}")
         if self.observed < 1 or self.new < 1:
             raise ValueError(f"SpaceConfig: observed and new frames must be >= 1, got {self.observed}, {self.new}")
         if self.seam_blend < 0:
@@ -62,6 +71,11 @@ class SpaceConfig:
     @property
     def window(self) -> int:
         return self.observed + self.new
+
+
+# The paper's configuration (groups one after another, every group slot computed, InterGen's
+# sampler cut to 20 DDIM steps): what benchmarks.env and evaluate's --versus-paper compare with.
+PAPER_SPACE = SpaceConfig(order="sequential", layout="slots", sampler=smp.SamplerConfig(num_steps=20))
 
 
 # --------------------------------------------------------------------------- geometry
@@ -170,6 +184,17 @@ def _scatter_to_characters(slot_windows: jax.Array, action: jax.Array) -> jax.Ar
     return slot_windows[slot, side]
 
 
+def unit_slots(key: jax.Array, history: jax.Array, real: jax.Array, action: jax.Array,
+               frames: rep.CanonicalFrame | None = None, observe: jax.Array | None = None) -> Slots:
+    """A unit's group slots under re-grouping ``action`` (see :func:`unit_clip` for the arguments)."""
+    members, hist, member_real, valid = _slot_inputs(history, real, action)
+    observe = jnp.ones((G.NUM_CHARACTERS,), jnp.float32) if observe is None else jnp.asarray(observe, jnp.float32)
+    _, _, member_observed, _ = _slot_inputs(history, observe, action)
+    if frames is None:
+        frames = _slot_frames(hist, member_real)
+    return Slots(jax.random.split(key, G.MAX_GROUPS), members, hist, member_real, member_observed, valid, frames)
+
+
 def unit_clip(net: Net, key: jax.Array, history: jax.Array, real: jax.Array, action: jax.Array,
               external: Targets, config: SpaceConfig, frames: rep.CanonicalFrame | None = None,
               observe: jax.Array | None = None) -> UnitClip:
@@ -181,16 +206,43 @@ def unit_clip(net: Net, key: jax.Array, history: jax.Array, real: jax.Array, act
     observe: ``[4]`` whose history is inpainted (0 for a character's first clip; default all).
     """
     chex.assert_shape(history, (G.NUM_CHARACTERS, config.observed, rep.FEATURE_DIM))
-    members, hist, member_real, valid = _slot_inputs(history, real, action)
-    observe = jnp.ones((G.NUM_CHARACTERS,), jnp.float32) if observe is None else jnp.asarray(observe, jnp.float32)
-    _, _, member_observed, _ = _slot_inputs(history, observe, action)
-    if frames is None:
-        frames = _slot_frames(hist, member_real)
-    slots = Slots(jax.random.split(key, G.MAX_GROUPS), members, hist, member_real, member_observed, valid, frames)
-    generate = _sequential if config.order == "sequential" else _parallel
-    out = generate(net, slots, external, config)
-    chex.assert_shape(out.x0, (G.MAX_GROUPS, 2, config.window, rep.FEATURE_DIM))
-    return UnitClip(_scatter_to_characters(out.x0, action), out.x0, _scatter_to_characters(out.raw, action))
+    add = lambda x: None if x is None else jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], x)  # noqa: E731
+    clip = units_clip(net, key[None], history[None], jnp.asarray(real)[None], jnp.asarray(action)[None],
+                      add(external), config, add(frames), add(observe))
+    return jax.tree_util.tree_map(lambda a: a[0], clip)
+
+
+def units_clip(net: Net, keys: jax.Array, history: jax.Array, real: jax.Array, actions: jax.Array,
+               external: Targets, config: SpaceConfig, frames: rep.CanonicalFrame | None = None,
+               observe: jax.Array | None = None, mesh=None) -> UnitClip:
+    """The next clip of ``U`` units at once: :func:`unit_clip` with a leading unit axis on every
+    argument (keys ``[U]``, history ``[U, 4, H, 262]``, real ``[U, 4]``, actions ``[U]``, external
+    ``[U, K, W, 2]`` / ``[U, K]``, frames ``[U, 4]``, observe ``[U, 4]``) and on the result.
+
+    The groups are laid out by ``config.layout`` (sequential order): "slots" runs every unit's four
+    slots under ``vmap``; "packed" generates only the real groups, ``U`` at a time
+    (:func:`_packed`). The parallel order always generates all slots together. mesh: optional
+    device mesh over which each packed chunk's windows are split (``sharding.constrain_batch``).
+    """
+    u = history.shape[0]
+    chex.assert_shape(history, (u, G.NUM_CHARACTERS, config.observed, rep.FEATURE_DIM))
+    chex.assert_shape(actions, (u,))
+    if frames is None and observe is None:
+        slots = jax.vmap(unit_slots)(keys, history, real, actions)
+    elif observe is None:
+        slots = jax.vmap(lambda k, h, r, a, f: unit_slots(k, h, r, a, frames=f))(keys, history, real, actions, frames)
+    elif frames is None:
+        slots = jax.vmap(lambda k, h, r, a, o: unit_slots(k, h, r, a, observe=o))(keys, history, real, actions, observe)
+    else:
+        slots = jax.vmap(unit_slots)(keys, history, real, actions, frames, observe)
+    if config.order == "sequential" and config.layout == "packed":
+        out = _packed(net, slots, external, config, mesh)
+    else:
+        generate = _sequential if config.order == "sequential" else _parallel
+        out = jax.vmap(lambda sl, ext: generate(net, sl, ext, config))(slots, external)
+    chex.assert_shape(out.x0, (u, G.MAX_GROUPS, 2, config.window, rep.FEATURE_DIM))
+    scatter = jax.vmap(_scatter_to_characters)
+    return UnitClip(scatter(out.x0, actions), out.x0, scatter(out.raw, actions))
 
 
 def _unit_targets(generated_hips: jax.Array, generated: jax.Array, members: jax.Array,
@@ -269,3 +321,89 @@ def _parallel(net: Net, slots: Slots, external: Targets, config: SpaceConfig) ->
     valid = slots.valid[:, None, None, None]
     to_world = jax.vmap(lambda x, f: _to_world(x, f, net))
     return smp.Denoised(to_world(out.x0, frames) * valid, to_world(out.raw, frames) * valid)
+
+
+def _packed(net: Net, slots: Slots, external: Targets, config: SpaceConfig, mesh=None) -> smp.Denoised:
+    """The sequential order over only the real groups of ``U`` units (``config.layout = "packed"``).
+
+    A unit's k-th group is generated after its (k-1)-th, guided against the ones before it, as in
+    :func:`_sequential`; across units the groups are independent given the last clip. So the real
+    groups, ordered by (k, unit), are generated in chunks of ``U`` windows (one network batch per
+    DDIM step): a ``lax.while_loop`` runs ``ceil(groups / U)`` chunks instead of four slot steps.
+    A unit with four groups can have two of them in one chunk (its 3rd and 4th, when fewer than
+    ``U`` units have three or more): those two are guided against each other's current x0 at
+    every step, the Jacobi coupling of :func:`_parallel`. Otherwise every group sees exactly what
+    :func:`_sequential` shows it, and draws the same noise (its slot key).
+
+    slots: leading ``[U, S]``; external: hips ``[U, K, W, 2]``, valid ``[U, K]``. -> per-slot world
+    windows ``[U, S, 2, W, 262]`` (zeros in unused slots).
+    """
+    u, s_count = slots.valid.shape
+    w = config.window
+    g = config.guidance
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((u * s_count,) + a.shape[2:]), slots)
+    unit_of = jnp.repeat(jnp.arange(u), s_count)  # [U S]
+    rank = jnp.where(slots.valid, jnp.arange(s_count)[None, :] * u + jnp.arange(u)[:, None], u * s_count)
+    order = jnp.argsort(rank.reshape(-1))  # flat slot ids, the real groups first by (k, unit)
+    count = jnp.sum(slots.valid.astype(jnp.int32))
+    precondition = preconditioner(net.stats, config.observed, g)
+    types = jnp.full((u,), net.motion_type, jnp.int32)
+
+    def chunk(j, carry):
+        x0_all, raw_all, gen_hips, generated = carry
+        rows = jax.lax.dynamic_slice(order, (j * u,), (u,))
+        row_valid = (j * u + jnp.arange(u)) < count
+        sl = jax.tree_util.tree_map(lambda a: a[rows], flat)
+        units = unit_of[rows]
+        observed, mask = jax.vmap(lambda h, r, f: observed_window(h, r, f, net, w))(
+            sl.history, sl.real * sl.observe, sl.frames)
+        mask = jnp.broadcast_to(mask, observed.shape)
+        sl, observed, mask = sharding.constrain_batch((sl, observed, mask), mesh)  # the chunk's windows
+        # Targets of row r: its unit's characters generated in earlier chunks, its unit's groups
+        # in this chunk (their current x0), then the characters outside its unit.
+        in_chunk = (units[:, None] == units[None, :]) & ~jnp.eye(u, dtype=bool) & row_valid[None, :]  # [U, U]
+        chunk_real = jnp.where(in_chunk[:, :, None], sl.real[None, :, :] * sl.valid[None, :, None], 0.0)  # [U, U, 2]
+        own = (jnp.arange(G.NUM_CHARACTERS)[None, :, None] == sl.members[:, None, :]).any(axis=-1)  # [U, 4]
+        earlier = Targets(gen_hips[units], generated[units] * (1.0 - own))
+        ext = Targets(external.hips[units], external.valid[units])
+
+        def guide_all(x0):
+            world = jax.vmap(lambda x, f: rep.to_world(rep.features_to_positions(rep.denormalize(x, net.stats)), f))(
+                jax.lax.stop_gradient(x0), sl.frames)  # [U, 2, W, 22, 3]
+            hips = world[:, :, :, PELVIS][..., jnp.array([0, 2])].reshape(u * 2, w, 2)
+
+            def one(x, real, frame, m, e_hips, e_valid, c_valid, x_ext_hips, x_ext_valid):
+                targets = Targets(jnp.concatenate([e_hips, hips, x_ext_hips]),
+                                  jnp.concatenate([e_valid, c_valid.reshape(-1), x_ext_valid]))
+                objective = lambda z: guidance_objective(z, frame, real, targets, net.stats, config.observed, g)  # noqa: E731
+                return smp.guide(x, objective, g.guidance_scale, m, precondition)
+
+            return jax.vmap(one)(x0, sl.real, sl.frames, mask, earlier.hips, earlier.valid, chunk_real,
+                                 ext.hips, ext.valid)
+
+        align = smp.seam_aligner(observed, mask, net.stats, config.seam_blend) if config.seam_blend else None
+        out = smp.denoise_loop(net.denoise, net.schedule, config.sampler, sl.keys, observed, mask, types,
+                               net.null_type, guide_all if g.active else None, align, stats=net.stats)
+        to_world = jax.vmap(lambda x, f: _to_world(x, f, net))
+        x0, raw = to_world(out.x0, sl.frames), to_world(out.raw, sl.frames)
+        write = jnp.where(row_valid, rows, u * s_count)  # rows past the real groups are dropped
+        x0_all = x0_all.at[write].set(x0, mode="drop")
+        raw_all = raw_all.at[write].set(raw, mode="drop")
+        # The real members become targets of their unit's later groups.
+        hips = hips_xz(x0)  # [U, 2, W, 2]
+        for k in range(2):
+            c = sl.members[:, k]
+            is_target = row_valid & (c >= 0) & (sl.real[:, k] > 0)
+            at_unit = jnp.where(is_target, units, u)
+            gen_hips = gen_hips.at[at_unit, jnp.maximum(c, 0)].set(hips[:, k], mode="drop")
+            generated = generated.at[at_unit, jnp.maximum(c, 0)].set(1.0, mode="drop")
+        return x0_all, raw_all, gen_hips, generated
+
+    zeros = jnp.zeros((u * s_count, 2, w, rep.FEATURE_DIM), jnp.float32)
+    init = (zeros, zeros, jnp.zeros((u, G.NUM_CHARACTERS, w, 2), jnp.float32),
+            jnp.zeros((u, G.NUM_CHARACTERS), jnp.float32))
+    chunks = (count + u - 1) // u
+    _, carry = jax.lax.while_loop(lambda c: c[0] < chunks, lambda c: (c[0] + 1, chunk(c[0], c[1])), (0, init))
+    x0_all, raw_all = carry[0], carry[1]
+    shape = (u, s_count, 2, w, rep.FEATURE_DIM)
+    return smp.Denoised(x0_all.reshape(shape), raw_all.reshape(shape))

@@ -1,8 +1,9 @@
 """The transition planner's network (docs/METHOD.md §6): a permutation-aware policy over re-groupings.
 
-Each character's observation is encoded by one shared MLP; each possible *block* (the 6 pairs
-and the 4 singles) gets a score from its members' encodings (symmetric in the two members),
-their relative geometry and whether they dance together now; a re-grouping's logit is the sum
+Each character's observation (in its own frame) is encoded by one shared MLP; each possible
+*block* (the 6 pairs and the 4 singles) gets a score from its members' encodings (symmetric in
+the two members), their relative geometry (distance, facings, where each stands in the other's
+frame: nothing depends on the unit's heading) and whether they dance together now; a re-grouping's logit is the sum
 of its blocks' scores plus a learned multiple of how often it was used in the novelty window.
 Permuting the characters therefore permutes the action probabilities the same way. The value
 head reads permutation-invariant pooled encodings.
@@ -20,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia.interaction import groups as G
+from mcia.interaction import env as E
 from mcia.interaction.env import Observation
 
 _PAIRS = np.asarray(G.BLOCKS[:6])  # [6, 2]; NumPy: no backend at import (jax.distributed starts first)
@@ -56,9 +58,12 @@ class Planner(nn.Module):
         a, b = _PAIRS[:, 0], _PAIRS[:, 1]
         dist = jnp.linalg.norm(obs.pelvis[a] - obs.pelvis[b], axis=-1, keepdims=True)
         facing_dot = jnp.sum(obs.facing[a] * obs.facing[b], axis=-1, keepdims=True)
+        # Where each stands in the other's frame, symmetric in the two (heading free).
+        b_from_a = E.in_own_frame(obs.pelvis[b] - obs.pelvis[a], obs.facing[a])
+        a_from_b = E.in_own_frame(obs.pelvis[a] - obs.pelvis[b], obs.facing[b])
         together = obs.partner[a, b][:, None]
-        pair_in = jnp.concatenate([h[a] + h[b], h[a] * h[b], dist, facing_dot, together,
-                                   jnp.broadcast_to(context, (6, c.hidden))], axis=-1)
+        pair_in = jnp.concatenate([h[a] + h[b], h[a] * h[b], dist, facing_dot, b_from_a + a_from_b,
+                                   b_from_a * a_from_b, together, jnp.broadcast_to(context, (6, c.hidden))], axis=-1)
         pair_scores = _mlp(pair_in, c.hidden, 1, 1, "pair", 0.01)[:, 0]  # [6]
         single = (1.0 - obs.partner.sum(axis=1))[:, None]  # 1 when dancing alone now
         single_in = jnp.concatenate([h, single, jnp.broadcast_to(context, (4, c.hidden))], axis=-1)

@@ -36,7 +36,7 @@ class PPOConfig:
     # environments stepped in parallel (split over the devices)
     num_envs: int = dataclasses.field(default=8, metadata={"flag": "envs", "aliases": ("num-envs",)})
     rollout_steps: int = 6  # environment steps per update and environment
-    num_updates: int = 40  # PPO updates (each: rollout, GAE, epochs)
+    num_updates: int = 120  # PPO updates (each: rollout, GAE, epochs); the main job's ~10 min of training
     update_epochs: int = 4  # epochs over each rollout
     num_minibatches: int = 2  # minibatches per epoch
     lr: float = 3e-3  # Adam learning rate

@@ -11,8 +11,9 @@ checkpoint after every chunk of updates (run the same command again to resume), 
 (``planner.msgpack``), ``learning_curve.csv`` and ``.png``, and prints, last, one JSON line with
 ``learned_return`` (greedy planner), ``learned_sampled_return`` (planner sampled), ``random_return``,
 ``keep_partners_return`` (mean and ``*_stderr`` over
-``eval_episodes`` episodes on seeds never used in training), ``train_seconds`` and
-``compile_seconds``.
+``eval_episodes`` episodes on seeds never used in training), each policy's ``*_regroup_share``
+(the share of its steps that changed someone's partner) and ``*_action_histogram`` (how often it
+chose each of the 10 re-groupings), ``train_seconds`` and ``compile_seconds``.
 
 The environments are split over ``--devices`` devices (0: all of ``jax.devices()``, every host's
 when ``jax.distributed`` was started from the environment, see ``mcia.sharding``); ``--envs``
@@ -201,9 +202,11 @@ def evaluate_policies(network, params, env, env_params, config: MainConfig) -> d
     eval_key = jax.random.PRNGKey(config.seed + EVAL_SEED_OFFSET)
     result = {}
     for index, name in enumerate(POLICIES):
-        returns = np.asarray(evaluate(index, eval_key))
+        returns, actions, changed = (np.asarray(x) for x in evaluate(index, eval_key))
         result[f"{name}_return"] = float(returns.mean())
         result[f"{name}_return_stderr"] = float(returns.std(ddof=1) / np.sqrt(len(returns)))
+        result[f"{name}_regroup_share"] = round(float(changed.mean()), 4)  # steps that changed a partner
+        result[f"{name}_action_histogram"] = np.bincount(actions.reshape(-1), minlength=G.NUM_ACTIONS).tolist()
     result["learned_beats_random_by_2_stderr"] = bool(
         result["learned_return"] - result["random_return"]
         > 2 * np.hypot(result["learned_return_stderr"], result["random_return_stderr"]))

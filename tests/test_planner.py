@@ -576,6 +576,14 @@ def test_ppo_main_outputs(ppo_run):
     for name in ("train_seconds", "compile_seconds"):
         assert np.isfinite(result[name]) and result[name] >= 0.0, name
     assert result["eval_episodes"] == 4
+    # What each policy did: 4 episodes x 2 clips of actions; keeping partners never re-groups,
+    # random re-grouping (1 in 10 keeps a given grouping) nearly always does.
+    for name in ("learned", "random", "keep_partners", "learned_sampled"):
+        hist = result[f"{name}_action_histogram"]
+        assert len(hist) == G.NUM_ACTIONS and sum(hist) == 4 * 2, (name, hist)
+        assert 0.0 <= result[f"{name}_regroup_share"] <= 1.0, name
+    assert result["keep_partners_regroup_share"] == 0.0
+    assert result["random_regroup_share"] >= 0.5
     out = ppo_run["out"]
     raw, meta = checkpoint.load(ppo_run["planner"])
     assert meta["kind"] == "planner" and meta["planner"] == {"hidden": 16, "layers": ppo.PPOConfig().layers}

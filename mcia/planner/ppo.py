@@ -25,6 +25,7 @@ from flax.training.train_state import TrainState
 from jax.sharding import Mesh
 
 from mcia import sharding
+from mcia.interaction import groups as G
 from mcia.planner.network import Planner, PlannerConfig
 
 
@@ -228,8 +229,11 @@ class _Train(NamedTuple):
 
 
 def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_clips: int | None = None):
-    """Mean undiscounted return of ``policy(key, obs) -> action`` over ``episodes`` episodes run
-    in parallel (one vmapped, scanned program). -> returns ``[episodes]``."""
+    """Undiscounted returns of ``policy(key, obs) -> action`` over ``episodes`` episodes run in
+    parallel (one vmapped, scanned program), and what the policy did.
+
+    -> (returns ``[episodes]``, actions ``[clips, episodes]``, changed ``[clips, episodes]``: 1 where
+    the action changed someone's partner, a re-grouping, 0 where everyone kept theirs)."""
     k_reset, k_run = jax.random.split(key)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes), env_params)
 
@@ -237,10 +241,12 @@ def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_cli
         obs, state, total = carry
         k_pol, k_env = jax.random.split(k)
         action = jax.vmap(policy)(jax.random.split(k_pol, episodes), obs)
+        changed = (G.transitions(state.action, action) > 0).astype(jnp.float32)
         obs, state, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, episodes), state, action, env_params)
-        return (obs, state, total + reward), None
+        return (obs, state, total + reward), (action, changed)
 
     clips = env.config.episode_clips if episode_clips is None else episode_clips
-    (_, _, total), _ = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)), jax.random.split(k_run, clips))
-    return total
+    (_, _, total), (actions, changed) = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)),
+                                                     jax.random.split(k_run, clips))
+    return total, actions, changed

@@ -564,6 +564,17 @@ def test_seam_jerk_energy_hand_made():
     np.testing.assert_allclose(E.seam_jerk_energy(cubic, 10), (6e-3 * float(FPS) ** 2) ** 2, rtol=1e-2)
     windows = np.asarray(rep.motion_to_features(jnp.stack([cubic, cubic]), None))[None]  # [1, 2, 19, 262]
     assert E.data_seam_sigma2(windows, 8) == pytest.approx((6e-3 * float(FPS) ** 2) ** 2, rel=1e-2)
+    # The reward on that seam: r_smooth = exp(-D / sigma^2), plus lambda_div for a new grouping.
+    four = jnp.asarray(np.asarray(rep.motion_to_features(jnp.stack([cubic] * 4), None)))  # [4, 19, 262]
+    d = (6e-3 * float(FPS) ** 2) ** 2
+    recent = jnp.asarray([0, -1, -1])
+    for weight in (1.0, 0.2):
+        r_new, parts = E.reward(four, 10, recent, jnp.int32(4), jnp.float32(d), weight)
+        r_old, _ = E.reward(four, 10, recent, jnp.int32(0), jnp.float32(d), weight)
+        assert float(parts["r_smooth"]) == pytest.approx(np.exp(-1.0), rel=3e-2)
+        assert float(r_new - r_old) == pytest.approx(weight, abs=1e-6)  # only r_div differs
+    with pytest.raises(ValueError, match="div_weight"):
+        E.EnvConfig(div_weight=-1.0)
 
 
 # =========================================================================== scenes

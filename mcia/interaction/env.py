@@ -48,11 +48,14 @@ class EnvConfig:
     pair_distance: float = 1.5  # metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
     matchings_only: bool = False  # only the three perfect matchings (no singles)
+    div_weight: float = 1.0  # lambda_div, the weight of r_div in r = r_smooth + lambda_div r_div (the paper: 1)
 
     def __post_init__(self):
         if self.episode_clips < 1 or self.novelty_window < 1 or self.bank_size < 1:
             raise ValueError(f"EnvConfig: episode_clips, novelty_window and bank_size must be >= 1, got "
                              f"{self.episode_clips}, {self.novelty_window}, {self.bank_size}")
+        if self.div_weight < 0:
+            raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
 
     @property
     def num_actions(self) -> int:
@@ -169,8 +172,9 @@ def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) ->
 
 
 def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
-           smooth_sigma2: jax.Array) -> tuple[jax.Array, dict]:
-    """The planner's reward for a unit's new clip (eqs. 13-15): ``r = r_smooth + r_div``,
+           smooth_sigma2: jax.Array, div_weight: float = 1.0) -> tuple[jax.Array, dict]:
+    """The planner's reward for a unit's new clip (eqs. 13-15): ``r = r_smooth + lambda_div r_div``
+    (``div_weight`` = lambda_div; the paper's sum is lambda_div = 1),
 
         r_smooth = exp(-D / sigma^2)                                              (eq. 14)
         D = mean over characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
@@ -182,7 +186,7 @@ def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
     d = jnp.mean(seam_jerk_energy(rep.features_to_positions(window), seam))
     r_smooth = jnp.exp(-d / smooth_sigma2)
     r_div = (~(recent == action).any()).astype(jnp.float32)
-    return r_smooth + r_div, {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d}
+    return r_smooth + div_weight * r_div, {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d}
 
 
 class InteractionEnv:
@@ -238,7 +242,8 @@ class InteractionEnv:
         history = state.window[:, -space.observed:]
         none = Targets(jnp.zeros((0, space.window, 2)), jnp.zeros((0,)))
         clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
-        r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2)
+        r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2,
+                          self.config.div_weight)
         # The seam as the model made it (before seam blending), for measuring what the reward sees.
         parts["seam_jerk_raw"] = jnp.mean(seam_jerk_energy(rep.features_to_positions(clip.raw_windows), space.observed))
         recent = jnp.concatenate([action[None], state.recent[:-1]])

@@ -153,6 +153,17 @@ def test_episode_needs_a_transition():
         EV.run_episode(net, jax.random.PRNGKey(0), 4, 1, SC.keep_policy, CFG)
 
 
+def _seed_metrics(rng, gap: float, jitter: float, partner) -> EV.EpisodeMetrics:
+    """Episode metrics of 8 seeds of 4 static characters at (0, 0), (g, 0), (0, 3), (g, 3), with
+    g = gap + jitter * uniform per seed and the partner table ``partner [4]``; stacked ``[8]``."""
+    out = []
+    for _ in range(8):
+        g = gap + jitter * rng.random()
+        world = _static_bodies([(0, 0), (g, 0), (0, 3), (g, 3)], 4 * W_NEW)
+        out.append(EV.episode_metrics(_clips(world), jnp.asarray(np.tile(partner, (4, 1))), jnp.ones(4), half=3))
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
+
+
 def test_entry_point_configs_refuse_bad_values_and_claims_read_the_rows():
     from experiments import applications, evaluate
 
@@ -164,17 +175,8 @@ def test_entry_point_configs_refuse_bad_values_and_claims_read_the_rows():
         applications.ApplicationsConfig(rows=("large_scene_7",))
     # Claims read the per-seed metrics of two methods on the same seeds (paired intervals).
     rng = np.random.default_rng(0)
-    frames = 4 * W_NEW
-
-    def metrics_of(offset):  # 8 seeds of 4 static characters; ``offset`` moves the hips apart
-        out = []
-        for _ in range(8):
-            spread = offset + 0.1 * rng.random()
-            world = _static_bodies([(0, 0), (spread, 0), (0, 3), (spread, 3)], frames)
-            out.append(EV.episode_metrics(_clips(world), jnp.asarray(np.tile([1, 0, 3, 2], (4, 1))), jnp.ones(4), half=3))
-        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
-
-    results = {("Ours", 4): (metrics_of(1.0), None), ("InterGen", 4): (metrics_of(0.2), None)}
+    results = {("Ours", 4): (_seed_metrics(rng, 1.0, 0.1, [1, 0, 3, 2]), None),  # offset moves the hips apart
+               ("InterGen", 4): (_seed_metrics(rng, 0.2, 0.1, [1, 0, 3, 2]), None)}
     entries = evaluate.claim_entries(results, 4, {})
     hd = next(e for e in entries if e["claim"].startswith("HD"))
     assert hd["holds"] and hd["ci95"][0] > 0.1 and hd["seeds"] == 8 and hd["characters"] == 4
@@ -187,17 +189,8 @@ def test_versus_paper_entries_give_better_worse_or_no_difference():
     from experiments import evaluate
 
     rng = np.random.default_rng(1)
-    frames = 4 * W_NEW
-
-    def metrics_of(gap):  # 8 seeds; 0 and 1 are NOT partners (0-2, 1-3): gap < 0.3 m makes them close
-        out = []
-        for _ in range(8):
-            g = gap + 0.02 * rng.random()
-            world = _static_bodies([(0, 0), (g, 0), (0, 3), (g, 3)], frames)
-            out.append(EV.episode_metrics(_clips(world), jnp.asarray(np.tile([2, 3, 0, 1], (4, 1))), jnp.ones(4), half=3))
-        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
-
-    far, near = metrics_of(1.0), metrics_of(0.1)
+    # 0 and 1 are NOT partners (0-2, 1-3): a gap < 0.3 m makes them close.
+    far, near = _seed_metrics(rng, 1.0, 0.02, [2, 3, 0, 1]), _seed_metrics(rng, 0.1, 0.02, [2, 3, 0, 1])
     entries = {e["statistic"]: e for e in evaluate.versus_paper_entries("InterGen†", 4, far, near, {})}
     assert set(entries) == set(evaluate.VERSUS_PAPER_STATS) - {"FID_k", "FID_g", "FID_i"}  # no FID reference
     assert entries["non_partner_close_share"]["verdict"] == "better"

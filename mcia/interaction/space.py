@@ -227,11 +227,8 @@ def units_clip(net: Net, keys: jax.Array, history: jax.Array, real: jax.Array, a
     u = history.shape[0]
     chex.assert_shape(history, (u, G.NUM_CHARACTERS, config.observed, rep.FEATURE_DIM))
     chex.assert_shape(actions, (u,))
-    if frames is None and observe is None:
-        slots = jax.vmap(unit_slots)(keys, history, real, actions)
-    elif observe is None:
-        slots = jax.vmap(lambda k, h, r, a, f: unit_slots(k, h, r, a, frames=f))(keys, history, real, actions, frames)
-    elif frames is None:
+    observe = jnp.ones((u, G.NUM_CHARACTERS), jnp.float32) if observe is None else observe
+    if frames is None:
         slots = jax.vmap(lambda k, h, r, a, o: unit_slots(k, h, r, a, observe=o))(keys, history, real, actions, observe)
     else:
         slots = jax.vmap(unit_slots)(keys, history, real, actions, frames, observe)

@@ -2,8 +2,11 @@
 
     python -m experiments.ppo [--out runs/ppo] [--num-updates 120] [--model PATH] [--devices N] ...
 
-Every setting of ``PPOConfig`` (``--lr``, ``--envs``, ``--rollout-steps``, ...), of the environment
-(``--episode-clips``, ``--pair-distance``, ...) and of its interaction space (``--ddim-steps``,
+The planner trains in the world Table 1 judges it in (``mcia.interaction.env.SceneEnv``): scenes of
+``--characters`` (16) characters started on the evaluation's grid, units formed by distance and
+re-formed every clip, neighbours kept apart by the guidance; every unit is an agent of the one
+planner. Every setting of ``PPOConfig`` (``--lr``, ``--envs``: scenes, ``--rollout-steps``, ...), of
+the environment (``--characters``, ``--episode-clips``, ``--spacing``, ...) and of its interaction space (``--ddim-steps``,
 ``--tau``, ``--guidance-scale``, ``--seam-blend``, ``--order``, ...) is a flag; ``--help`` lists them.
 
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
@@ -27,6 +30,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -56,7 +60,7 @@ class MainConfig:
     ppo: ppo.PPOConfig = ppo.PPOConfig()
     env: E.EnvConfig = E.EnvConfig()
     chunk: int = 2  # updates per compiled call (progress and checkpoints in between)
-    eval_episodes: int = 64  # episodes per policy in the final evaluation
+    eval_episodes: int = 16  # scenes (episodes) per policy in the final evaluation, each of every unit
     devices: int = sharding.devices_field()  # devices the environments are split over (0: all available)
 
     def __post_init__(self):
@@ -66,8 +70,10 @@ class MainConfig:
             raise ValueError(f"--devices must be 0 (all available) or a device count, got {self.devices}")
 
 
-def make_env(config: MainConfig, model) -> tuple[E.InteractionEnv, E.EnvParams]:
-    env = E.InteractionEnv(config.env)
+def make_env(config: MainConfig, model) -> tuple[E.SceneEnv, E.EnvParams]:
+    """The training world: scenes of ``--characters`` characters on the evaluation's grid
+    (:class:`E.SceneEnv`), every unit an agent of the shared planner."""
+    env = E.SceneEnv(config.env)
     key = jax.random.PRNGKey
     return env, E.make_params(env, model.net(), key(config.seed + 77), key(config.seed + 78))
 
@@ -146,9 +152,10 @@ def checkpoint_step(runner, rows: list[dict], config: MainConfig, out: Path) -> 
         write_curve(rows, out)
 
 
-def train_chunks(trainer, runner, rows: list[dict], config: MainConfig, out: Path):
-    """Train to ``num_updates`` in compiled chunks with a progress bar, checkpointing after each.
-    -> (runner, rows, seconds per update of each chunk)."""
+def train_chunks(trainer, runner, rows: list[dict], config: MainConfig, out: Path, env_shape: tuple[int, ...] = ()):
+    """Train to ``num_updates`` in compiled chunks with a progress bar, checkpointing after each;
+    a curve row's ``env_steps`` counts unit clips (agent-steps: ``env_shape`` agents per
+    environment step). -> (runner, rows, seconds per update of each chunk)."""
     from tqdm import tqdm
 
     pc = config.ppo
@@ -162,7 +169,7 @@ def train_chunks(trainer, runner, rows: list[dict], config: MainConfig, out: Pat
         runner, metrics = chunk(runner, n)
         jax.block_until_ready(metrics)
         chunk_seconds.append((time.time() - t0) / n)  # per update
-        rows += curve_rows(jax.tree_util.tree_map(np.asarray, metrics), n, pc.num_envs * pc.rollout_steps)
+        rows += curve_rows(jax.tree_util.tree_map(np.asarray, metrics), n, pc.batch_size(math.prod(env_shape)))
         done = int(runner.update)
         bar.update(n)
         bar.set_postfix(reward=f"{rows[-1]['mean_reward']:.3f}", r_div=f"{rows[-1]['r_div']:.2f}",
@@ -234,7 +241,7 @@ def main(argv: list[str] | None = None) -> dict:
     trainer = ppo.make_train(config.ppo, env, env_params, mesh=mesh)
     runner, rows = resume_or_init(trainer, config, out / "checkpoint.msgpack", mesh)
     t_start = time.time()
-    runner, rows, chunk_seconds = train_chunks(trainer, runner, rows, config, out)
+    runner, rows, chunk_seconds = train_chunks(trainer, runner, rows, config, out, env.action_shape)
     compile_seconds, train_seconds, steady = compile_and_train_seconds(chunk_seconds, config, time.time() - t_start)
     save_planner(runner, env_params, config, model, out)
     t_eval = time.time()

@@ -521,7 +521,7 @@ def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained,
 # =========================================================================== experiments.ppo
 
 
-MAIN_FLAGS = ["--envs", "2", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
+MAIN_FLAGS = ["--envs", "2", "--characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "4", "--ddim-steps", "1", "--bank-size", "4", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16"]
 
@@ -630,3 +630,96 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
     np.testing.assert_array_equal(clips.actions[0], np.argmax(np.asarray(logits), axis=1))
     np.testing.assert_array_equal(clips.partner[0], SC.apply_actions(scene.partner, scene.units, clips.actions[0]))
     np.testing.assert_array_equal(SC.unit_recent(scene2)[:, :2], np.asarray(clips.actions)[::-1].T)
+
+
+# =========================================================================== the scene world
+
+
+SCENE_ENV = E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, characters=6, spacing=2.0)
+
+
+@pytest.fixture(scope="module")
+def scene_setup(env_setup):
+    """A SceneEnv of 6 characters (capacity 8: two units, the second holding two fillers)."""
+    _, params, _, _ = env_setup
+    env = E.SceneEnv(SCENE_ENV)
+    return env, params, jax.jit(env.reset), jax.jit(env.step)
+
+
+def test_scene_env_reset_is_the_evaluation_grid(scene_setup):
+    env, params, reset, _ = scene_setup
+    assert env.units == 2 and env.action_shape == (2,)
+    obs, state = reset(KEY, params)
+    scene = state.scene
+    assert obs.poses.shape == (2, 4, 66 * len(E.OBS_POSE_FRAMES)) and obs.recent.shape == (2, G.NUM_ACTIONS)
+    assert sorted(np.asarray(scene.units).reshape(-1).tolist()) == list(range(8))
+    np.testing.assert_array_equal(scene.real, [1, 1, 1, 1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(scene.observed, scene.real)
+    assert scene.memory.shape == (8, 3)
+    np.testing.assert_array_equal(scene.units, SC.scene_units(scene))
+    # Each real pair starts at its grid point (2 m apart): its A's pelvis where the bank window's
+    # was, 5 cm from the window's origin (the test skeleton's pelvis is off its centre line).
+    _, origin = SC.placement_frames(6, 8, 2.0, "random", KEY)
+    hips = np.asarray(rep.features_to_positions(scene.window[:, 0]))[:, 0, [0, 2]]
+    for p in range(3):
+        assert np.linalg.norm(hips[2 * p] - origin[p, [0, 2]]) < 0.06, p
+    assert float(jnp.abs(scene.window[6:]).max()) == 0.0, "fillers hold no placed window"
+    # Everyone keeps their partner at first: the current grouping is the only recent one.
+    np.testing.assert_array_equal(obs.recent.sum(axis=1), [1, 1])
+    np.testing.assert_array_equal(obs.progress, [0.0, 0.0])
+
+
+def test_scene_env_step_rewards_every_unit_on_its_raw_clip(scene_setup):
+    env, params, reset, step = scene_setup
+    _, state = reset(KEY, params)
+    scene = state.scene
+    actions = jnp.array([4, 0], jnp.int32)
+    recent = SC.unit_recent(scene)
+    obs, stepped, r, done, info = step(jax.random.PRNGKey(5), state, actions, params)
+    assert_finite((obs, stepped, r, info))
+    assert r.shape == (2,) and not bool(done)
+    new = stepped.scene
+    np.testing.assert_array_equal(new.units, SC.scene_units(new))  # re-formed for the next clip
+    assert int(new.clip) == 1 and np.allclose(obs.progress, 0.5)
+    chosen, real = np.asarray(SC.apply_actions(scene.partner, scene.units, actions)), np.asarray(scene.real) > 0
+    want_partner = [int(p) if real[c] and p >= 0 and real[p] else -1 for c, p in enumerate(chosen)]
+    np.testing.assert_array_equal(new.partner, want_partner)  # a real character beside a filler dances alone
+    # By hand: each unit's window (no seam blending: the raw clip is the output) and reward().
+    for u in range(2):
+        want, parts = E.reward(new.window[scene.units[u]], CFG.observed, recent[u], actions[u], params.smooth_sigma2,
+                               1.0, scene.real[scene.units[u]])
+        np.testing.assert_allclose(r[u], want, rtol=1e-5)
+    assert float(info["r_div"]) == pytest.approx(float(jnp.mean((recent != actions[:, None]).all(axis=1))))
+    np.testing.assert_allclose(stepped.episode_return, jnp.mean(r), rtol=1e-6)
+    # The fillers' seams do not count: unit 1 holds characters 6 and 7 (imaginary).
+    energy = E.seam_jerk_energy(rep.features_to_positions(new.window[scene.units[1]]), CFG.observed)
+    real1 = np.asarray(scene.real[scene.units[1]])
+    np.testing.assert_allclose(info["seam_jerk"][1], float((energy * real1).sum() / real1.sum()), rtol=1e-5)
+    # The second clip ends the episode; the auto-reset starts a fresh scene.
+    obs2, state2, _, done2, _ = step(jax.random.PRNGKey(6), stepped, jnp.array([0, 0]), params)
+    assert bool(done2) and int(state2.scene.clip) == 0 and float(state2.episode_return) == 0.0
+    np.testing.assert_array_equal(obs2.progress, [0.0, 0.0])
+
+
+def test_ppo_trains_every_unit_of_a_scene(scene_setup):
+    env, params, _, _ = scene_setup
+    config = dataclasses.replace(PPO, num_minibatches=2)
+    t = ppo.make_train(config, env, params)
+    runner, metrics = jax.jit(t.train)(KEY)
+    assert_finite((runner, metrics))
+    assert runner.obs.poses.shape == (config.num_envs, 2, 4, 66 * len(E.OBS_POSE_FRAMES))
+    np.testing.assert_array_equal(metrics["episodes"], [config.num_envs] * config.num_updates)
+    assert int(runner.train_state.step) == config.num_updates * 2  # 2 minibatches of 2 x 2 x 2 agent-steps
+    with pytest.raises(ValueError, match="divisible"):
+        ppo.make_train(dataclasses.replace(PPO, num_minibatches=3), env, params)
+    # evaluate: every unit acts; keeping partners never re-groups, its return is the units' mean.
+    keep = jax.jit(lambda k: ppo.evaluate(lambda key, o: _keep(o), env, params, k, 2))
+    returns, actions, changed = keep(KEY)
+    assert returns.shape == (2,) and actions.shape == (2, 2, 2) and changed.shape == (2, 2, 2)
+    assert float(changed.max()) == 0.0 and np.isfinite(np.asarray(returns)).all()
+
+
+def _keep(obs: E.Observation) -> jax.Array:
+    from experiments.ppo import keep_action
+
+    return keep_action(obs)

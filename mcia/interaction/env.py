@@ -3,11 +3,21 @@
 ``step_env`` followed by the auto-reset; ``default_params``, ``action_space`` and
 ``observation_space`` are gymnax's, so gymnax wrappers plug in.
 
-One environment is one four-character planning unit. ``reset`` places two pairs in the world:
-their first clips come from a bank of windows the model generated with nothing observed
-(drawn once, ahead of training, so that the auto-reset inside ``step`` costs a gather rather
-than a second generation), each placed at a random position and heading. ``step_env`` generates
-the unit's next clip under the chosen re-grouping with the interaction space, and
+Two worlds share the reward, the observation and the first-clip bank:
+
+- :class:`SceneEnv` (what ``experiments.ppo`` trains in) is the world Table 1 judges the
+  planner in: a scene of ``EnvConfig.characters`` characters whose pairs start on the
+  evaluation's grid (``spacing`` metres, random headings), grouped into four-character units by
+  the greedy distance strategy and re-formed before every clip, every unit keeping its distance
+  from the other units' characters through the cross-group guidance. Every unit is an agent of
+  one shared policy: actions, rewards and observations have a leading ``[U]`` units axis.
+- :class:`InteractionEnv` is one four-character unit alone (two pairs ``pair_distance`` apart,
+  nothing around them): the environment of the speed benchmarks and the reward-variance study.
+
+Either way the first clips come from a bank of windows the model generated with nothing
+observed (drawn once, ahead of training, so that the auto-reset inside ``step`` costs a gather
+rather than a second generation), each pair placed at its position and heading. ``step_env``
+generates the next clip under the chosen re-groupings with the interaction space, and
 :func:`reward` scores it (eqs. 13-15).
 """
 
@@ -17,6 +27,7 @@ import dataclasses
 import functools
 from typing import TYPE_CHECKING, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -29,6 +40,7 @@ from mcia.data.skeleton import FPS, PELVIS
 from mcia.diffusion import sampler as smp
 from mcia.diffusion.net import Net
 from mcia.interaction import groups as G
+from mcia.interaction import scene as SC
 from mcia.interaction.guidance import Targets
 from mcia.interaction.space import SpaceConfig, unit_clip
 
@@ -45,7 +57,9 @@ class EnvConfig:
     space: SpaceConfig = PLANNING_SPACE  # the interaction space the planner acts in
     episode_clips: int = 6  # clips generated per episode after the first
     novelty_window: int = G.NOVELTY_WINDOW  # previous groupings r_div (eq. 15) compares with
-    pair_distance: float = 1.5  # metres between the two pairs' origins at reset
+    characters: int = 16  # SceneEnv: characters of a training scene (Table 1's larger size; 4: one unit)
+    spacing: float = SC.PAIR_SPACING  # SceneEnv: metres between neighbouring pairs at reset (evaluation's grid)
+    pair_distance: float = 1.5  # InteractionEnv: metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
     matchings_only: bool = False  # only the three perfect matchings (no singles)
     div_weight: float = 1.0  # lambda_div, the weight of r_div in r = r_smooth + lambda_div r_div (the paper: 1)
@@ -54,6 +68,8 @@ class EnvConfig:
         if self.episode_clips < 1 or self.novelty_window < 1 or self.bank_size < 1:
             raise ValueError(f"EnvConfig: episode_clips, novelty_window and bank_size must be >= 1, got "
                              f"{self.episode_clips}, {self.novelty_window}, {self.bank_size}")
+        if self.characters < 2 or self.characters % 2:
+            raise ValueError(f"EnvConfig: characters must be an even number >= 2 (pairs), got {self.characters}")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
 
@@ -172,18 +188,21 @@ def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) ->
 
 
 def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
-           smooth_sigma2: jax.Array, div_weight: float = 1.0) -> tuple[jax.Array, dict]:
+           smooth_sigma2: jax.Array, div_weight: float = 1.0, real: jax.Array | None = None) -> tuple[jax.Array, dict]:
     """The planner's reward for a unit's new clip (eqs. 13-15): ``r = r_smooth + lambda_div r_div``
     (``div_weight`` = lambda_div; the paper's sum is lambda_div = 1),
 
         r_smooth = exp(-D / sigma^2)                                              (eq. 14)
-        D = mean over characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
+        D = mean over (real) characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
         r_div = 1 if action is not among the unit's recent groupings, else 0      (eq. 15)
 
     acc in m/s^2 of the world joint positions. window ``[4, W, 262]`` world features whose
-    frame ``seam`` is the first generated one; recent ``[K]`` (-1 = none). -> (r, parts).
+    frame ``seam`` is the first generated one; recent ``[K]`` (-1 = none); real ``[4]`` weights
+    of the characters in D (None: all four; a scene's fillers are not real). -> (r, parts).
     """
-    d = jnp.mean(seam_jerk_energy(rep.features_to_positions(window), seam))
+    energy = seam_jerk_energy(rep.features_to_positions(window), seam)  # [4]
+    real = jnp.ones_like(energy) if real is None else jnp.asarray(real, energy.dtype)
+    d = jnp.sum(energy * real) / jnp.maximum(jnp.sum(real), 1.0)
     r_smooth = jnp.exp(-d / smooth_sigma2)
     r_div = (~(recent == action).any()).astype(jnp.float32)
     return r_smooth + div_weight * r_div, {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d}
@@ -202,6 +221,15 @@ class InteractionEnv:
     @property
     def num_actions(self) -> int:
         return G.NUM_ACTIONS
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """Shape of one environment's action (and reward): ``()``, a single agent."""
+        return ()
+
+    def current_actions(self, state: EnvState) -> jax.Array:
+        """The grouping in force before the next step (what a new action is a transition from)."""
+        return state.action
 
     def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
         from gymnax.environments import spaces
@@ -262,6 +290,100 @@ class InteractionEnv:
         return pick(obs_reset, obs_step), pick(fresh, stepped), r, done, info
 
 
+def scene_observations(scene: SC.Scene, episode_clips: int) -> Observation:
+    """Each unit's observation of a running scene, as :func:`observe` builds a unit's (episode
+    progress from the scene's clip count; the novelty counts from its characters' memory,
+    :func:`SC.unit_recent`). -> leading axis ``[U]``."""
+    actions = SC.unit_actions(scene.partner, scene.units)
+    windows = scene.window[scene.units]  # [U, 4, W, 262]
+
+    def one(window, action, recent):
+        return observe(EnvState(window, action, recent, scene.clip, jnp.float32(0.0)), episode_clips)
+
+    return jax.vmap(one)(windows, actions, SC.unit_recent(scene))
+
+
+class SceneState(NamedTuple):
+    scene: SC.Scene  # the running scene (its ``units`` are the ones the next clip is generated with)
+    episode_return: jax.Array  # [] sum over the episode's clips of the units' mean reward
+
+
+class SceneEnv(InteractionEnv):
+    """The planner's training world, the one ``experiments.evaluate`` judges it in.
+
+    A scene of ``config.characters`` characters: at reset its pairs stand on the evaluation's
+    grid (:func:`SC.placement_frames`, ``config.spacing`` metres, a random heading per pair),
+    each holding a first clip from the bank, and the units are formed greedily by distance
+    (:func:`SC.scene_units`). A step generates every unit's next clip at once
+    (:func:`SC.scene_clip`: the units guided away from each other's characters, as in a
+    rollout) under ``actions [U]``, then re-forms the units (every ``SC.REFORM_EVERY`` clips, as
+    :func:`SC.rollout` does) so that the next observation is of the units the next actions apply
+    to. Every unit is an agent of one shared policy: the observation has a leading ``[U]`` axis
+    (:func:`scene_observations`), the reward is per unit (:func:`reward` on the unit's raw clip,
+    the motion as the model made it, with the unit's recent re-groupings from its characters'
+    memory), ``done`` is the scene's. Because units are re-formed, unit ``u``'s next observation
+    is in general another group's: a value bootstrapped from it estimates a similar group's
+    return, the usual approximation of parameter sharing with independent agents.
+    """
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        super().__init__(config)
+        self.capacity = SC.capacity_for(config.characters)
+
+    @property
+    def units(self) -> int:
+        return self.capacity // 4
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """One re-grouping per unit: ``(U,)``."""
+        return (self.units,)
+
+    def current_actions(self, state: SceneState) -> jax.Array:
+        scene = state.scene
+        return SC.unit_actions(scene.partner, scene.units)
+
+    def reset(self, key: jax.Array, params: EnvParams) -> tuple[Observation, SceneState]:
+        c = self.config
+        scene, real = SC.empty_scene(c.characters, c.space, self.capacity, c.spacing)
+        k_pick, k_place = jax.random.split(key)
+        yaw, origin = SC.placement_frames(c.characters, self.capacity, c.spacing, "random", k_place)
+        pick = jax.random.randint(k_pick, (self.capacity // 2,), 0, params.bank.shape[0])
+        placed = jax.vmap(SC.place_window)(params.bank[pick], yaw, origin)  # [P, 2, W, 262]
+        window = placed.reshape((self.capacity,) + placed.shape[2:]) * jnp.asarray(real)[:, None, None]
+        scene = scene._replace(window=window, observed=scene.real,  # fillers stay unplaced (zero)
+                               memory=SC.fresh_memory(scene.partner, c.novelty_window))
+        scene = scene._replace(units=SC.scene_units(scene))
+        return scene_observations(scene, c.episode_clips), SceneState(scene, jnp.float32(0.0))
+
+    def step_env(self, key: jax.Array, state: SceneState, actions: jax.Array, params: EnvParams):
+        """Every unit's next clip under ``actions [U]``. -> (obs ``[U]``-leading, state, reward
+        ``[U]``, done ``[]``, info)."""
+        c, space = self.config, self.config.space
+        actions = jnp.asarray(actions, jnp.int32)
+        chex.assert_shape(actions, self.action_shape)
+        if c.matchings_only:
+            actions = jnp.minimum(actions, G.NUM_MATCHINGS - 1)
+        scene = state.scene
+        recent = SC.unit_recent(scene)  # [U, K]
+        before = self.current_actions(state)
+        new, _, raw = SC.scene_clip(params.net, key, scene, actions, space)
+        # The reward sees each unit's seam as the model made it: its history, then its raw frames.
+        made = jnp.concatenate([scene.window[:, -space.observed:], raw], axis=1)  # [C, W, 262]
+        r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0))(
+            made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight,
+            scene.real[scene.units])
+        if SC.REFORM_EVERY > 0:
+            due = new.clip % SC.REFORM_EVERY == 0
+            new = new._replace(units=jnp.where(due, SC.scene_units(new), new.units))
+        done = new.clip >= c.episode_clips
+        stepped = SceneState(new, state.episode_return + jnp.mean(r))
+        info = {"r_smooth": jnp.mean(parts["r_smooth"]), "r_div": jnp.mean(parts["r_div"]),
+                "seam_jerk": parts["seam_jerk"], "episode_return": stepped.episode_return,
+                "transitions": G.transitions(before, actions)}
+        return scene_observations(new, c.episode_clips), stepped, r, done, info
+
+
 def data_seam_sigma2(windows: jax.Array, seam: int) -> float:
     """The data's mean of ``D`` at frame ``seam`` of real windows ``[N, 2, F, 262]`` (canonical
     or world: D is frame free) — the scale of a real seam, for comparison with sigma^2."""
@@ -287,7 +409,8 @@ def generate_bank(net: Net, key: jax.Array, size: int, config: SpaceConfig) -> j
 
 def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Array, episodes: int = 32) -> float:
     """``sigma^2`` of r_smooth from the model itself: the median seam energy ``D`` of a clip
-    after a uniformly random re-grouping, over ``episodes`` reset scenes.
+    after a uniformly random re-grouping, over ``episodes`` reset scenes (every unit of them, in
+    a :class:`SceneEnv`).
 
     Scaled to the model's own re-groupings, a typical re-grouping scores ``exp(-1)``, a smoother
     one more and a rougher one less, which is the comparison the planner has to make. (Scaled to
@@ -299,7 +422,7 @@ def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Arr
     keys = jax.random.split(k_reset, episodes)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    actions = jax.random.randint(k_act, (episodes,), 0, env.config.num_actions)
+    actions = jax.random.randint(k_act, (episodes,) + env.action_shape, 0, env.config.num_actions)
     _, _, _, _, info = step(keys, state, actions, params)
     return float(jnp.median(info["seam_jerk"]))
 

@@ -15,23 +15,10 @@ import jax.numpy as jnp
 from mcia import checkpoint
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
+from mcia.interaction.env import scene_observations  # noqa: F401  (the planner's view of a scene)
 from mcia.planner.network import Planner, PlannerConfig
 
 DEFAULT_PLANNER_PATH = Path(__file__).resolve().parents[1] / "assets" / "planner" / "planner.msgpack"
-
-
-def scene_observations(scene: SC.Scene, episode_clips: int) -> E.Observation:
-    """Each unit's observation, as the environment builds it (episode progress from the scene's
-    clip count; the novelty counts from its characters' memory, :func:`SC.unit_recent`).
-    -> leading axis ``[U]``."""
-    actions = SC.unit_actions(scene.partner, scene.units)
-    windows = scene.window[scene.units]  # [U, 4, W, 262]
-
-    def one(window, action, recent):
-        state = E.EnvState(window, action, recent, scene.clip, jnp.float32(0.0))
-        return E.observe(state, episode_clips)
-
-    return jax.vmap(one)(windows, actions, SC.unit_recent(scene))
 
 
 def load_planner(path: str | Path) -> tuple[Planner, dict, dict]:

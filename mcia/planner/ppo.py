@@ -7,6 +7,11 @@ n)`` (a ``lax.scan`` of ``n`` updates) and ``train(key)`` (init and the scan ove
 compiled program). Long runs call ``train_chunk`` from a loop that shows progress and writes
 checkpoints between chunks; the maths is the same function either way.
 
+An environment whose ``action_shape`` is ``(U,)`` (:class:`mcia.interaction.env.SceneEnv`) has
+``U`` agents per environment sharing the policy: observations, actions, values and rewards carry
+a ``[U]`` axis after the environment axis, ``done`` is broadcast over it, GAE runs per agent and
+the minibatches are drawn from all ``steps x envs x U`` agent-steps.
+
 Given a ``mesh`` (:func:`mcia.sharding.make_mesh`), the environment axis — environment states,
 observations, the per-environment keys and each step's transitions — is split over its devices
 and the parameters and optimiser state are replicated; the results are the single-device ones.
@@ -15,9 +20,11 @@ and the parameters and optimiser state are replicated; the results are the singl
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import chex
+import distrax
 import jax
 import jax.numpy as jnp
 import optax
@@ -34,8 +41,8 @@ class PPOConfig:
     """PPO settings. The defaults are the measured ones (docs/DECISIONS.md): at lr 1e-3 and
     entropy 0.01 the planner's entropy stayed at ln 10 and it lost to random re-grouping."""
 
-    # environments stepped in parallel (split over the devices)
-    num_envs: int = dataclasses.field(default=8, metadata={"flag": "envs", "aliases": ("num-envs",)})
+    # environments (scenes: 2 x 16 characters = 8 units, agents) stepped in parallel (split over the devices)
+    num_envs: int = dataclasses.field(default=2, metadata={"flag": "envs", "aliases": ("num-envs",)})
     rollout_steps: int = 6  # environment steps per update and environment
     num_updates: int = 120  # PPO updates (each: rollout, GAE, epochs); the main job's ~10 min of training
     update_epochs: int = 4  # epochs over each rollout
@@ -52,13 +59,17 @@ class PPOConfig:
     layers: int = 2  # planner network depth
 
     def __post_init__(self):
-        if (self.num_envs * self.rollout_steps) % self.num_minibatches:
-            raise ValueError(f"num_envs * rollout_steps ({self.num_envs * self.rollout_steps}) must be divisible "
-                             f"by num_minibatches ({self.num_minibatches})")
+        if min(self.num_envs, self.rollout_steps, self.num_minibatches) < 1:
+            raise ValueError(f"num_envs, rollout_steps and num_minibatches must be >= 1, got {self.num_envs}, "
+                             f"{self.rollout_steps}, {self.num_minibatches}")
+
+    def batch_size(self, agents: int = 1) -> int:
+        """Agent-steps per update: rollout steps x environments x agents per environment."""
+        return self.rollout_steps * self.num_envs * agents
 
 
 class Transition(NamedTuple):
-    done: jax.Array
+    done: jax.Array  # [..., agents]: the environment's done, broadcast over its agents
     action: jax.Array
     value: jax.Array
     reward: jax.Array
@@ -135,12 +146,14 @@ def place_runner(runner: RunnerState, mesh: Mesh | None) -> RunnerState:
 
 
 def _epoch(carry, batch, apply_fn, config: PPOConfig):
-    """One epoch over a rollout ``batch = (traj, advantages, targets)`` (leading ``[T, E]``):
-    shuffled minibatches, one gradient step each. -> ((train state, key), losses [M, 4])."""
+    """One epoch over a rollout ``batch = (traj, advantages, targets)`` (leading ``[T, E]`` or
+    ``[T, E, U]``, as ``advantages``): shuffled minibatches, one gradient step each.
+    -> ((train state, key), losses [M, 4])."""
     ts, key = carry
     key, k_perm = jax.random.split(key)
-    size = config.num_envs * config.rollout_steps
-    flat = jax.tree_util.tree_map(lambda x: x.reshape((size,) + x.shape[2:]), batch)
+    lead = batch[1].ndim
+    size = batch[1].size
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((size,) + x.shape[lead:]), batch)
     perm = jax.random.permutation(k_perm, size)
     shape = (config.num_minibatches, size // config.num_minibatches)
     shuffled = jax.tree_util.tree_map(lambda x: x[perm].reshape(shape + x.shape[1:]), flat)
@@ -157,7 +170,7 @@ def _epoch(carry, batch, apply_fn, config: PPOConfig):
 def update_metrics(traj: Transition, losses, update: jax.Array) -> dict:
     """An update's metrics: every entry of the environment's ``info`` averaged over the steps
     (``episode_*`` entries over the steps that ended an episode), rewards, losses, entropy."""
-    done = traj.done.astype(jnp.float32)
+    done = traj.done.reshape(traj.done.shape[:2] + (-1,))[..., 0].astype(jnp.float32)  # [T, E] per environment
     finished = jnp.maximum(done.sum(), 1.0)
     info = {k: (jnp.sum(v * done) / finished if k.startswith("episode_") else v.mean()) for k, v in traj.info.items()}
     names = ("loss", "value_loss", "actor_loss", "entropy")
@@ -174,6 +187,12 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     sharding.check_divisible(config.num_envs, mesh, "num_envs")
     by_env = lambda tree: sharding.constrain_batch(tree, mesh)  # noqa: E731
     network = make_network(config)
+    agent_shape = tuple(getattr(env, "action_shape", ()))
+    agents = math.prod(agent_shape)
+    if config.batch_size(agents) % config.num_minibatches:
+        raise ValueError(f"rollout_steps x num_envs x agents ({config.batch_size(agents)}) must be divisible by "
+                         f"num_minibatches ({config.num_minibatches})")
+    apply = batched_apply(network, len(agent_shape) + 1)
 
     def lr_schedule(count):
         total = config.num_updates * config.update_epochs * config.num_minibatches
@@ -184,7 +203,8 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
         k_net, k_env, k_run = jax.random.split(key, 3)
         env_keys = by_env(jax.random.split(k_env, config.num_envs))
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(env_keys, env_params)
-        params = network.init(k_net, jax.tree_util.tree_map(lambda x: x[0], obs))
+        one_unit = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[1 + len(agent_shape):])[0], obs)
+        params = network.init(k_net, one_unit)
         tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr_schedule, eps=1e-5))
         ts = TrainState.create(apply_fn=network.apply, params=params, tx=tx)
         return shard_runner(RunnerState(ts, env_state, obs, k_run, jnp.int32(0)), mesh)
@@ -192,20 +212,23 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     def env_step(runner: RunnerState, _):
         ts, env_state, obs, key, n = runner
         key, k_act, k_env = jax.random.split(key, 3)
-        pi, value = jax.vmap(lambda o: network.apply(ts.params, o))(obs)
+        logits, value = apply(ts.params, obs)
+        pi = distrax.Categorical(logits=logits)
         action = pi.sample(seed=k_act)
         log_prob = pi.log_prob(action)
         obs2, env_state, reward, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             by_env(jax.random.split(k_env, config.num_envs)), env_state, action, env_params)
+        done = jnp.broadcast_to(done.reshape(done.shape + (1,) * len(agent_shape)), reward.shape)
         transition = by_env(Transition(done, action, value, reward, log_prob, obs, info))
         return RunnerState(ts, by_env(env_state), by_env(obs2), key, n), transition
 
     def update(runner: RunnerState, _=None):
         runner, traj = jax.lax.scan(env_step, runner, None, config.rollout_steps)
-        _, last_value = jax.vmap(lambda o: network.apply(runner.train_state.params, o))(runner.obs)
+        _, last_value = apply(runner.train_state.params, runner.obs)
         advantages, targets = gae(traj.value, traj.reward, traj.done, last_value, config.gamma, config.gae_lambda)
 
-        epoch = lambda carry, _: _epoch(carry, (traj, advantages, targets), network.apply, config)  # noqa: E731
+        batch = (traj._replace(info={}), advantages, targets)  # info (per environment) only feeds the metrics
+        epoch = lambda carry, _: _epoch(carry, batch, network.apply, config)  # noqa: E731
         (ts, key), losses = jax.lax.scan(epoch, (runner.train_state, runner.key), None, config.update_epochs)
         metrics = update_metrics(traj, losses, runner.update + 1)
         # The same layout in as out, so that chunk after chunk reuses one compiled program.
@@ -220,6 +243,19 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     return _Train(init, update, train_chunk, train, network)
 
 
+def batched_apply(network: Planner, dims: int):
+    """``(params, obs) -> (logits, value)`` of ``network`` over ``dims`` leading batch axes of
+    ``obs`` (environments, then agents)."""
+    def one(params, obs):
+        pi, value = network.apply(params, obs)
+        return pi.logits, value
+
+    f = one
+    for _ in range(dims):
+        f = jax.vmap(f, in_axes=(None, 0))
+    return f
+
+
 class _Train(NamedTuple):
     init: Any
     update: Any
@@ -229,22 +265,28 @@ class _Train(NamedTuple):
 
 
 def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_clips: int | None = None):
-    """Undiscounted returns of ``policy(key, obs) -> action`` over ``episodes`` episodes run in
-    parallel (one vmapped, scanned program), and what the policy did.
+    """Undiscounted returns of ``policy(key, obs) -> action`` (one unit's) over ``episodes``
+    episodes run in parallel (one vmapped, scanned program), and what the policy did. In an
+    environment of ``U`` agents the policy acts for each unit and an episode's return is the sum
+    over clips of the units' mean reward (a unit's return, comparable across scene sizes).
 
-    -> (returns ``[episodes]``, actions ``[clips, episodes]``, changed ``[clips, episodes]``: 1 where
-    the action changed someone's partner, a re-grouping, 0 where everyone kept theirs)."""
+    -> (returns ``[episodes]``, actions ``[clips, episodes, *action_shape]``, changed (same shape):
+    1 where the action changed someone's partner, a re-grouping, 0 where everyone kept theirs)."""
     k_reset, k_run = jax.random.split(key)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes), env_params)
+    agent_shape = tuple(getattr(env, "action_shape", ()))
+    act = policy
+    for n in reversed(agent_shape):  # one key per agent
+        act = (lambda f, n: lambda k, o: jax.vmap(f)(jax.random.split(k, n), o))(act, n)
 
     def step(carry, k):
         obs, state, total = carry
         k_pol, k_env = jax.random.split(k)
-        action = jax.vmap(policy)(jax.random.split(k_pol, episodes), obs)
-        changed = (G.transitions(state.action, action) > 0).astype(jnp.float32)
+        action = jax.vmap(act)(jax.random.split(k_pol, episodes), obs)
+        changed = (G.transitions(jax.vmap(env.current_actions)(state), action) > 0).astype(jnp.float32)
         obs, state, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, episodes), state, action, env_params)
-        return (obs, state, total + reward), (action, changed)
+        return (obs, state, total + reward.reshape(episodes, -1).mean(axis=1)), (action, changed)
 
     clips = env.config.episode_clips if episode_clips is None else episode_clips
     (_, _, total), (actions, changed) = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)),

@@ -577,6 +577,43 @@ def test_seam_jerk_energy_hand_made():
         E.EnvConfig(div_weight=-1.0)
 
 
+def _action_with(partner) -> int:
+    """The re-grouping whose partner table (local, -1 alone) is ``partner``."""
+    return int(np.nonzero((G.PARTNER == np.asarray(partner)[None]).all(axis=1))[0][0])
+
+
+def test_partner_novelty_hand_made():
+    """r_div's "partners" novelty: someone gets a real partner it met in none of its memory entries."""
+    members = jnp.arange(4)
+    memory = E.recent_mates(jnp.asarray([0, -1, -1]))  # only the grouping (0,1), (2,3) so far
+    np.testing.assert_array_equal(memory[:, 0], G.PARTNER[0])
+    assert (np.asarray(memory[:, 1:]) == SC.NO_MEMORY).all()
+    novel = jax.jit(E.new_partner)
+    keep, singles = _action_with([1, 0, 3, 2]), _action_with([-1, -1, -1, -1])
+    old_pair, new_pair = _action_with([1, 0, -1, -1]), _action_with([2, -1, 0, -1])
+    swap = _action_with([2, 3, 0, 1])
+    assert not bool(novel(members, memory, keep, None))
+    assert not bool(novel(members, memory, singles, None)), "dancing alone is never novel"
+    assert not bool(novel(members, memory, old_pair, None))
+    assert bool(novel(members, memory, new_pair, None)) and bool(novel(members, memory, swap, None))
+    # A partner that is not real (a scene's filler) is no partner.
+    assert not bool(novel(members, memory, new_pair, jnp.array([1.0, 1.0, 0.0, 1.0])))
+    # Scene identities: members are slots, memory holds slots.
+    slots = jnp.array([8, 3, 5, 12])
+    scene_memory = jnp.array([[3, 5], [8, -1], [12, 8], [5, SC.NO_MEMORY]])  # 0 met 1 and 2, 2 met 3 and 0
+    assert not bool(novel(slots, scene_memory, new_pair, None))  # (8, 5) met one clip ago
+    assert bool(novel(slots, scene_memory, _action_with([3, -1, -1, 0]), None))  # (8, 12) never met
+    met = np.asarray(E.met_matrix(slots, scene_memory))
+    np.testing.assert_array_equal(met, [[0, 1, 1, 0], [1, 0, 0, 0], [1, 0, 0, 1], [0, 0, 1, 0]])
+    # The reward takes the novelty it is given.
+    four = jnp.zeros((4, 19, rep.FEATURE_DIM))
+    r_novel, parts = E.reward(four, 10, jnp.asarray([0, -1, -1]), jnp.int32(singles), jnp.float32(1.0), 0.5,
+                              novel=jnp.bool_(False))
+    assert float(parts["r_div"]) == 0.0 and float(r_novel) == pytest.approx(float(parts["r_smooth"]))
+    with pytest.raises(ValueError, match="novelty"):
+        E.EnvConfig(novelty="episode")
+
+
 # =========================================================================== scenes
 
 

@@ -178,7 +178,8 @@ def synthetic_observation(seed: int) -> E.Observation:
     per = lambda d: jnp.asarray(rng.normal(0.0, 1.0, (4, d)), jnp.float32)  # noqa: E731
     return E.Observation(per(2), per(2), per(2), per(66 * len(E.OBS_POSE_FRAMES)),
                          jnp.asarray(partner), jnp.asarray(rng.integers(0, 3, G.NUM_ACTIONS), jnp.float32),
-                         jnp.float32(rng.uniform()))
+                         jnp.float32(rng.uniform()), jnp.asarray(np.maximum(partner, rng.integers(0, 2, (4, 4))),
+                                                                 jnp.float32))
 
 
 @pytest.fixture(scope="module")
@@ -723,3 +724,25 @@ def _keep(obs: E.Observation) -> jax.Array:
     from experiments.ppo import keep_action
 
     return keep_action(obs)
+
+
+def test_scene_env_partner_novelty_follows_the_characters(scene_setup):
+    """With ``novelty="partners"`` each unit's r_div is whether it gives someone a partner that
+    character has not met in its memory (the scene's per-character record), and the observation's
+    ``met`` matrix reads the same record."""
+    _, params, reset, _ = scene_setup
+    env = E.SceneEnv(dataclasses.replace(SCENE_ENV, novelty="partners"))
+    _, state = reset(KEY, params)
+    scene = state.scene
+    keep = SC.unit_actions(scene.partner, scene.units)
+    swap = jnp.array([1, 1], jnp.int32)  # the matching (0,2), (1,3): new partners in a unit of two real pairs
+    _, _, r_keep, _, info_keep = jax.jit(env.step)(jax.random.PRNGKey(5), state, keep, params)
+    obs, stepped, _, _, info = jax.jit(env.step)(jax.random.PRNGKey(5), state, swap, params)
+    want = [bool(E.new_partner(scene.units[u], scene.memory[scene.units[u]], swap[u], scene.real[scene.units[u]]))
+            for u in range(2)]
+    assert want[0] and float(info_keep["r_div"]) == 0.0
+    assert float(info["r_div"]) == pytest.approx(np.mean(want))
+    new = stepped.scene
+    for u in range(2):
+        members = new.units[u]
+        np.testing.assert_array_equal(obs.met[u], E.met_matrix(members, new.memory[members]))

@@ -48,6 +48,7 @@ SEAM_HALF = 5  # frames each side of the seam in r_smooth ("ten frames at the tr
 # The planner's world is the default interaction space (generation's too); Table 1 judges the
 # planner in this same space.
 PLANNING_SPACE = SpaceConfig()
+NOVELTY = ("grouping", "partners")  # what r_div calls novel (EnvConfig.novelty)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +63,9 @@ class EnvConfig:
     pair_distance: float = 1.5  # InteractionEnv: metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
     matchings_only: bool = False  # only the three perfect matchings (no singles)
+    # what r_div (eq. 15) calls novel: "grouping" (a re-grouping not used in the window, the paper's
+    # words) or "partners" (someone gets a partner not met in the window; dancing alone is never novel)
+    novelty: str = "grouping"
     div_weight: float = 1.0  # lambda_div, the weight of r_div in r = r_smooth + lambda_div r_div (the paper: 1)
 
     def __post_init__(self):
@@ -70,6 +74,8 @@ class EnvConfig:
                              f"{self.episode_clips}, {self.novelty_window}, {self.bank_size}")
         if self.characters < 2 or self.characters % 2:
             raise ValueError(f"EnvConfig: characters must be an even number >= 2 (pairs), got {self.characters}")
+        if self.novelty not in NOVELTY:
+            raise ValueError(f"EnvConfig: novelty must be one of {NOVELTY}, got {self.novelty!r}")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
 
@@ -116,6 +122,7 @@ class Observation(NamedTuple):
     partner: jax.Array  # [4, 4] 1 where two characters are partners now
     recent: jax.Array  # [10] how often each re-grouping was used in the novelty window
     progress: jax.Array  # [] t / episode_clips
+    met: jax.Array  # [4, 4] 1 where two characters were grouped together within the novelty window
 
     @property
     def characters(self) -> jax.Array:
@@ -151,8 +158,10 @@ def unit_frame(positions: jax.Array) -> rep.CanonicalFrame:
     return rep.CanonicalFrame(yaw, centre)
 
 
-def observe(state: EnvState, episode_clips: int) -> Observation:
-    """The unit's observation; ``episode_clips`` scales the progress feature."""
+def observe(state: EnvState, episode_clips: int, met: jax.Array | None = None) -> Observation:
+    """The unit's observation; ``episode_clips`` scales the progress feature. met ``[4, 4]``:
+    who was grouped with whom in the novelty window (None: read from ``state.recent``, a lone
+    unit's groupings; a scene passes its characters' memory, :func:`met_matrix`)."""
     pos = rep.features_to_positions(state.window)  # [4, W, 22, 3]
     frame = unit_frame(pos[:, -1])
     local = rep.to_canonical(pos, frame)
@@ -168,9 +177,36 @@ def observe(state: EnvState, episode_clips: int) -> Observation:
     partner = (p[:, None] == jnp.arange(4)[None, :]).astype(jnp.float32)
     valid = state.recent >= 0
     recent = jnp.sum((state.recent[:, None] == jnp.arange(G.NUM_ACTIONS)[None]) * valid[:, None], axis=0)
+    met = met_matrix(jnp.arange(4), recent_mates(state.recent)) if met is None else met
     return Observation(local[:, -1, PELVIS, xz], rep.facing_direction(local[:, -1])[:, xz], velocity,
                        jnp.concatenate(poses, axis=-1), partner, recent.astype(jnp.float32),
-                       jnp.minimum(state.t, episode_clips).astype(jnp.float32) / episode_clips)
+                       jnp.minimum(state.t, episode_clips).astype(jnp.float32) / episode_clips,
+                       jnp.asarray(met, jnp.float32))
+
+
+def recent_mates(recent: jax.Array) -> jax.Array:
+    """A lone unit's memory in the scene's form: ``[4, K]`` the (local) character each was grouped
+    with in each of its recent groupings ``recent [K]`` (-1 alone; ``SC.NO_MEMORY`` where there is
+    no grouping yet)."""
+    mates = jnp.asarray(G.PARTNER)[jnp.maximum(recent, 0)].T  # [4, K]
+    return jnp.where(recent[None, :] >= 0, mates, SC.NO_MEMORY).astype(jnp.int32)
+
+
+def met_matrix(members: jax.Array, memory: jax.Array) -> jax.Array:
+    """``[4, 4]`` 1 where member j is among the characters member i was grouped with in its
+    memory. members ``[4]`` identities (scene slots), memory ``[4, K]`` identities."""
+    return (memory[:, None, :] == members[None, :, None]).any(axis=-1).astype(jnp.float32)
+
+
+def new_partner(members: jax.Array, memory: jax.Array, action: jax.Array, real: jax.Array | None = None) -> jax.Array:
+    """Whether re-grouping ``action`` gives some real member a real partner it was grouped with in
+    none of its memory entries (the ``"partners"`` novelty of r_div). members ``[4]``, memory
+    ``[4, K]`` as :func:`met_matrix`, real ``[4]`` (None: all). -> bool ``[]``."""
+    local = jnp.asarray(G.PARTNER)[action]  # [4] local partner, -1 alone
+    mate = jnp.where(local >= 0, members[jnp.maximum(local, 0)], -1)
+    real = jnp.ones(4) if real is None else jnp.asarray(real)
+    paired = (local >= 0) & (real > 0) & (real[jnp.maximum(local, 0)] > 0)
+    return (paired & ~(memory == mate[:, None]).any(axis=-1)).any()
 
 
 def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) -> jax.Array:
@@ -188,13 +224,18 @@ def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) ->
 
 
 def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
-           smooth_sigma2: jax.Array, div_weight: float = 1.0, real: jax.Array | None = None) -> tuple[jax.Array, dict]:
+           smooth_sigma2: jax.Array, div_weight: float = 1.0, real: jax.Array | None = None,
+           novel: jax.Array | None = None) -> tuple[jax.Array, dict]:
     """The planner's reward for a unit's new clip (eqs. 13-15): ``r = r_smooth + lambda_div r_div``
     (``div_weight`` = lambda_div; the paper's sum is lambda_div = 1),
 
         r_smooth = exp(-D / sigma^2)                                              (eq. 14)
         D = mean over (real) characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
-        r_div = 1 if action is not among the unit's recent groupings, else 0      (eq. 15)
+        r_div = 1 if action is novel, else 0                                      (eq. 15)
+
+    "Novel" is by default eq. 15 read literally: the re-grouping is not among the unit's recent
+    groupings ``recent``; ``novel`` (bool) overrides it (``EnvConfig.novelty = "partners"``:
+    :func:`new_partner`, someone gets a partner not met in the window).
 
     acc in m/s^2 of the world joint positions. window ``[4, W, 262]`` world features whose
     frame ``seam`` is the first generated one; recent ``[K]`` (-1 = none); real ``[4]`` weights
@@ -204,7 +245,8 @@ def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
     real = jnp.ones_like(energy) if real is None else jnp.asarray(real, energy.dtype)
     d = jnp.sum(energy * real) / jnp.maximum(jnp.sum(real), 1.0)
     r_smooth = jnp.exp(-d / smooth_sigma2)
-    r_div = (~(recent == action).any()).astype(jnp.float32)
+    novel = ~(recent == action).any() if novel is None else novel
+    r_div = jnp.asarray(novel).astype(jnp.float32)
     return r_smooth + div_weight * r_div, {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d}
 
 
@@ -245,6 +287,7 @@ class InteractionEnv:
             "poses": per(66 * len(OBS_POSE_FRAMES)), "partner": per(G.NUM_CHARACTERS, 0.0, 1.0),
             "recent": spaces.Box(0.0, float(self.config.novelty_window), (G.NUM_ACTIONS,), jnp.float32),
             "progress": spaces.Box(0.0, 1.0, (), jnp.float32),
+            "met": per(G.NUM_CHARACTERS, 0.0, 1.0),
         })
 
     @functools.cached_property
@@ -270,8 +313,10 @@ class InteractionEnv:
         history = state.window[:, -space.observed:]
         none = Targets(jnp.zeros((0, space.window, 2)), jnp.zeros((0,)))
         clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
+        novel = (new_partner(jnp.arange(4), recent_mates(state.recent), action)
+                 if self.config.novelty == "partners" else None)
         r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2,
-                          self.config.div_weight)
+                          self.config.div_weight, novel=novel)
         # The seam as the model made it (before seam blending), for measuring what the reward sees.
         parts["seam_jerk_raw"] = jnp.mean(seam_jerk_energy(rep.features_to_positions(clip.raw_windows), space.observed))
         recent = jnp.concatenate([action[None], state.recent[:-1]])
@@ -297,10 +342,11 @@ def scene_observations(scene: SC.Scene, episode_clips: int) -> Observation:
     actions = SC.unit_actions(scene.partner, scene.units)
     windows = scene.window[scene.units]  # [U, 4, W, 262]
 
-    def one(window, action, recent):
-        return observe(EnvState(window, action, recent, scene.clip, jnp.float32(0.0)), episode_clips)
+    def one(window, action, recent, members):
+        met = met_matrix(members, scene.memory[members])
+        return observe(EnvState(window, action, recent, scene.clip, jnp.float32(0.0)), episode_clips, met)
 
-    return jax.vmap(one)(windows, actions, SC.unit_recent(scene))
+    return jax.vmap(one)(windows, actions, SC.unit_recent(scene), scene.units)
 
 
 class SceneState(NamedTuple):
@@ -370,9 +416,11 @@ class SceneEnv(InteractionEnv):
         new, _, raw = SC.scene_clip(params.net, key, scene, actions, space)
         # The reward sees each unit's seam as the model made it: its history, then its raw frames.
         made = jnp.concatenate([scene.window[:, -space.observed:], raw], axis=1)  # [C, W, 262]
-        r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0))(
-            made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight,
-            scene.real[scene.units])
+        real = scene.real[scene.units]  # [U, 4]
+        novel = (jax.vmap(new_partner)(scene.units, scene.memory[scene.units], actions, real)
+                 if c.novelty == "partners" else None)
+        r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0, 0 if novel is not None else None))(
+            made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight, real, novel)
         if SC.REFORM_EVERY > 0:
             due = new.clip % SC.REFORM_EVERY == 0
             new = new._replace(units=jnp.where(due, SC.scene_units(new), new.units))

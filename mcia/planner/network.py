@@ -3,7 +3,8 @@
 Each character's observation (in its own frame) is encoded by one shared MLP; each possible
 *block* (the 6 pairs and the 4 singles) gets a score from its members' encodings (symmetric in
 the two members), their relative geometry (distance, facings, where each stands in the other's
-frame: nothing depends on the unit's heading) and whether they dance together now; a re-grouping's logit is the sum
+frame: nothing depends on the unit's heading), whether they dance together now and whether they
+were grouped together within the novelty window; a re-grouping's logit is the sum
 of its blocks' scores plus a learned multiple of how often it was used in the novelty window.
 Permuting the characters therefore permutes the action probabilities the same way. The value
 head reads permutation-invariant pooled encodings.
@@ -62,8 +63,10 @@ class Planner(nn.Module):
         b_from_a = E.in_own_frame(obs.pelvis[b] - obs.pelvis[a], obs.facing[a])
         a_from_b = E.in_own_frame(obs.pelvis[a] - obs.pelvis[b], obs.facing[b])
         together = obs.partner[a, b][:, None]
+        met = 0.5 * (obs.met[a, b] + obs.met[b, a])[:, None]  # grouped together within the novelty window
         pair_in = jnp.concatenate([h[a] + h[b], h[a] * h[b], dist, facing_dot, b_from_a + a_from_b,
-                                   b_from_a * a_from_b, together, jnp.broadcast_to(context, (6, c.hidden))], axis=-1)
+                                   b_from_a * a_from_b, together, met, jnp.broadcast_to(context, (6, c.hidden))],
+                                  axis=-1)
         pair_scores = _mlp(pair_in, c.hidden, 1, 1, "pair", 0.01)[:, 0]  # [6]
         single = (1.0 - obs.partner.sum(axis=1))[:, None]  # 1 when dancing alone now
         single_in = jnp.concatenate([h, single, jnp.broadcast_to(context, (4, c.hidden))], axis=-1)
@@ -84,5 +87,5 @@ def permute_observation(obs: Observation, perm: jax.Array, perm_index: int) -> O
     inv = jnp.argsort(perm)
     mapped = jnp.asarray(G.PERMUTED_ACTION)[perm_index]  # old action -> new action
     return obs._replace(pelvis=obs.pelvis[inv], facing=obs.facing[inv], velocity=obs.velocity[inv],
-                        poses=obs.poses[inv], partner=obs.partner[inv][:, inv],
+                        poses=obs.poses[inv], partner=obs.partner[inv][:, inv], met=obs.met[inv][:, inv],
                         recent=jnp.zeros_like(obs.recent).at[mapped].set(obs.recent))

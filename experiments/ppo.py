@@ -3,10 +3,10 @@
     python -m experiments.ppo [--out runs/ppo] [--num-updates 120] [--model PATH] [--devices N] ...
 
 The planner trains in the world Table 1 judges it in (``mcia.interaction.env.SceneEnv``): scenes of
-``--characters`` (16) characters started on the evaluation's grid, units formed by distance and
+``--scene-characters`` (16) characters started on the evaluation's grid, units formed by distance and
 re-formed every clip, neighbours kept apart by the guidance; every unit is an agent of the one
 planner. Every setting of ``PPOConfig`` (``--lr``, ``--envs``: scenes, ``--rollout-steps``, ...), of
-the environment (``--characters``, ``--episode-clips``, ``--spacing``, ...) and of its interaction space (``--ddim-steps``,
+the environment (``--scene-characters``, ``--episode-clips``, ``--spacing``, ...) and of its interaction space (``--ddim-steps``,
 ``--tau``, ``--guidance-scale``, ``--seam-blend``, ``--order``, ...) is a flag; ``--help`` lists them.
 
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
@@ -71,7 +71,7 @@ class MainConfig:
 
 
 def make_env(config: MainConfig, model) -> tuple[E.SceneEnv, E.EnvParams]:
-    """The training world: scenes of ``--characters`` characters on the evaluation's grid
+    """The training world: scenes of ``--scene-characters`` characters on the evaluation's grid
     (:class:`E.SceneEnv`), every unit an agent of the shared planner."""
     env = E.SceneEnv(config.env)
     key = jax.random.PRNGKey

@@ -36,7 +36,7 @@ PEER_TIMEOUT_S = 10  # MCIA_PEER_TIMEOUT of the children: a silent peer is dead 
 # process); generous, because the cores are shared (CI, other jobs).
 RUN_TIMEOUT_S = 400
 KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this after a process is killed
-MAIN_FLAGS = ["--envs", "2", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
+MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "2", "--ddim-steps", "1", "--bank-size", "2", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16", "--layers", "1", "--observed", "4", "--new", "6", "--seam-blend", "6",
               "--order", "parallel", "--no-anneal-lr"]  # no schedule: --num-updates does not change the program

@@ -522,7 +522,7 @@ def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained,
 # =========================================================================== experiments.ppo
 
 
-MAIN_FLAGS = ["--envs", "2", "--characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
+MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "4", "--ddim-steps", "1", "--bank-size", "4", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16"]
 
@@ -636,7 +636,7 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
 # =========================================================================== the scene world
 
 
-SCENE_ENV = E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, characters=6, spacing=2.0)
+SCENE_ENV = E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, scene_characters=6, spacing=2.0)
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@
 Two worlds share the reward, the observation and the first-clip bank:
 
 - :class:`SceneEnv` (what ``experiments.ppo`` trains in) is the world Table 1 judges the
-  planner in: a scene of ``EnvConfig.characters`` characters whose pairs start on the
+  planner in: a scene of ``EnvConfig.scene_characters`` characters whose pairs start on the
   evaluation's grid (``spacing`` metres, random headings), grouped into four-character units by
   the greedy distance strategy and re-formed before every clip, every unit keeping its distance
   from the other units' characters through the cross-group guidance. Every unit is an agent of
@@ -58,7 +58,7 @@ class EnvConfig:
     space: SpaceConfig = PLANNING_SPACE  # the interaction space the planner acts in
     episode_clips: int = 6  # clips generated per episode after the first
     novelty_window: int = G.NOVELTY_WINDOW  # previous groupings r_div (eq. 15) compares with
-    characters: int = 16  # SceneEnv: characters of a training scene (Table 1's larger size; 4: one unit)
+    scene_characters: int = 16  # SceneEnv: characters of a training scene (Table 1's larger size; 4: one unit)
     spacing: float = SC.PAIR_SPACING  # SceneEnv: metres between neighbouring pairs at reset (evaluation's grid)
     pair_distance: float = 1.5  # InteractionEnv: metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
@@ -72,8 +72,8 @@ class EnvConfig:
         if self.episode_clips < 1 or self.novelty_window < 1 or self.bank_size < 1:
             raise ValueError(f"EnvConfig: episode_clips, novelty_window and bank_size must be >= 1, got "
                              f"{self.episode_clips}, {self.novelty_window}, {self.bank_size}")
-        if self.characters < 2 or self.characters % 2:
-            raise ValueError(f"EnvConfig: characters must be an even number >= 2 (pairs), got {self.characters}")
+        if self.scene_characters < 2 or self.scene_characters % 2:
+            raise ValueError(f"EnvConfig: scene_characters must be an even number >= 2 (pairs), got {self.scene_characters}")
         if self.novelty not in NOVELTY:
             raise ValueError(f"EnvConfig: novelty must be one of {NOVELTY}, got {self.novelty!r}")
         if self.div_weight < 0:
@@ -357,7 +357,7 @@ class SceneState(NamedTuple):
 class SceneEnv(InteractionEnv):
     """The planner's training world, the one ``experiments.evaluate`` judges it in.
 
-    A scene of ``config.characters`` characters: at reset its pairs stand on the evaluation's
+    A scene of ``config.scene_characters`` characters: at reset its pairs stand on the evaluation's
     grid (:func:`SC.placement_frames`, ``config.spacing`` metres, a random heading per pair),
     each holding a first clip from the bank, and the units are formed greedily by distance
     (:func:`SC.scene_units`). A step generates every unit's next clip at once
@@ -374,7 +374,7 @@ class SceneEnv(InteractionEnv):
 
     def __init__(self, config: EnvConfig = EnvConfig()):
         super().__init__(config)
-        self.capacity = SC.capacity_for(config.characters)
+        self.capacity = SC.capacity_for(config.scene_characters)
 
     @property
     def units(self) -> int:
@@ -391,9 +391,9 @@ class SceneEnv(InteractionEnv):
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[Observation, SceneState]:
         c = self.config
-        scene, real = SC.empty_scene(c.characters, c.space, self.capacity, c.spacing)
+        scene, real = SC.empty_scene(c.scene_characters, c.space, self.capacity, c.spacing)
         k_pick, k_place = jax.random.split(key)
-        yaw, origin = SC.placement_frames(c.characters, self.capacity, c.spacing, "random", k_place)
+        yaw, origin = SC.placement_frames(c.scene_characters, self.capacity, c.spacing, "random", k_place)
         pick = jax.random.randint(k_pick, (self.capacity // 2,), 0, params.bank.shape[0])
         placed = jax.vmap(SC.place_window)(params.bank[pick], yaw, origin)  # [P, 2, W, 262]
         window = placed.reshape((self.capacity,) + placed.shape[2:]) * jnp.asarray(real)[:, None, None]

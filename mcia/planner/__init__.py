@@ -40,7 +40,12 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
     episode_clips = int(meta.get("episode_clips", E.EnvConfig().episode_clips))
     matchings_only = bool(meta.get("matchings_only", False))
 
+    window = int(meta.get("novelty_window", E.EnvConfig().novelty_window))
+
     def policy(key, scene):
+        if scene.memory.shape[1] != window:  # static: raised while tracing
+            raise ValueError(f"{path}: the planner was trained with a novelty window of {window} clips; the scene "
+                             f"remembers {scene.memory.shape[1]} (scenes use groups.NOVELTY_WINDOW)")
         obs = scene_observations(scene, episode_clips)
         pi, _ = jax.vmap(lambda o: network.apply(params, o))(obs)
         actions = pi.mode() if greedy else pi.sample(seed=key)

@@ -736,8 +736,9 @@ def test_scene_env_partner_novelty_follows_the_characters(scene_setup):
     scene = state.scene
     keep = SC.unit_actions(scene.partner, scene.units)
     swap = jnp.array([1, 1], jnp.int32)  # the matching (0,2), (1,3): new partners in a unit of two real pairs
-    _, _, r_keep, _, info_keep = jax.jit(env.step)(jax.random.PRNGKey(5), state, keep, params)
-    obs, stepped, _, _, info = jax.jit(env.step)(jax.random.PRNGKey(5), state, swap, params)
+    step = jax.jit(env.step)  # one program for both actions
+    _, _, r_keep, _, info_keep = step(jax.random.PRNGKey(5), state, keep, params)
+    obs, stepped, _, _, info = step(jax.random.PRNGKey(5), state, swap, params)
     want = [bool(E.new_partner(scene.units[u], scene.memory[scene.units[u]], swap[u], scene.real[scene.units[u]]))
             for u in range(2)]
     assert want[0] and float(info_keep["r_div"]) == 0.0

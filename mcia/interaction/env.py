@@ -421,9 +421,7 @@ class SceneEnv(InteractionEnv):
                  if c.novelty == "partners" else None)
         r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0, 0 if novel is not None else None))(
             made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight, real, novel)
-        if SC.REFORM_EVERY > 0:
-            due = new.clip % SC.REFORM_EVERY == 0
-            new = new._replace(units=jnp.where(due, SC.scene_units(new), new.units))
+        new = SC.reform_units(new)  # the units the next actions apply to, as rollout forms them
         done = new.clip >= c.episode_clips
         stepped = SceneState(new, state.episode_return + jnp.mean(r))
         info = {"r_smooth": jnp.mean(parts["r_smooth"]), "r_div": jnp.mean(parts["r_div"]),

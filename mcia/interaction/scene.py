@@ -135,6 +135,15 @@ def scene_units(scene: Scene) -> jax.Array:
     return form_units(hips_xz(scene.window[:, -1:])[:, 0], scene.real, scene.partner)
 
 
+def reform_units(scene: Scene, reform_every: int = REFORM_EVERY) -> Scene:
+    """The scene with its units re-formed (:func:`scene_units`) when its next clip's index
+    (``scene.clip``) is a multiple of ``reform_every`` (static; 0: never), else unchanged."""
+    if reform_every <= 0:
+        return scene
+    due = scene.clip % reform_every == 0
+    return scene._replace(units=jnp.where(due, scene_units(scene), scene.units))
+
+
 def unit_recent(scene: Scene) -> jax.Array:
     """Each unit's last K re-groupings, newest first, as action indices in the unit's current
     slot order, read from the characters' memory; a partner outside the unit counts as none;
@@ -389,9 +398,7 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
     def body(scene, k):
         if progress is not None:
             k, index = k
-        if reform_every > 0:
-            due = scene.clip % reform_every == 0
-            scene = scene._replace(units=jnp.where(due, scene_units(scene), scene.units))
+        scene = reform_units(scene, reform_every)
         k_pol, k_gen = jax.random.split(k)
         current = unit_actions(scene.partner, scene.units)
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)

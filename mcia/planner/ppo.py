@@ -187,7 +187,7 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     sharding.check_divisible(config.num_envs, mesh, "num_envs")
     by_env = lambda tree: sharding.constrain_batch(tree, mesh)  # noqa: E731
     network = make_network(config)
-    agent_shape = tuple(getattr(env, "action_shape", ()))
+    agent_shape = agents_of(env)
     agents = math.prod(agent_shape)
     if config.batch_size(agents) % config.num_minibatches:
         raise ValueError(f"rollout_steps x num_envs x agents ({config.batch_size(agents)}) must be divisible by "
@@ -243,6 +243,12 @@ def make_train(config: PPOConfig, env, env_params, mesh: Mesh | None = None):
     return _Train(init, update, train_chunk, train, network)
 
 
+def agents_of(env) -> tuple[int, ...]:
+    """The agent axes of one environment's action and reward: ``()`` for one agent, ``(U,)``
+    for a scene of ``U`` units."""
+    return tuple(getattr(env, "action_shape", ()))
+
+
 def batched_apply(network: Planner, dims: int):
     """``(params, obs) -> (logits, value)`` of ``network`` over ``dims`` leading batch axes of
     ``obs`` (environments, then agents)."""
@@ -274,7 +280,7 @@ def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_cli
     1 where the action changed someone's partner, a re-grouping, 0 where everyone kept theirs)."""
     k_reset, k_run = jax.random.split(key)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes), env_params)
-    agent_shape = tuple(getattr(env, "action_shape", ()))
+    agent_shape = agents_of(env)
     act = policy
     for n in reversed(agent_shape):  # one key per agent
         act = (lambda f, n: lambda k, o: jax.vmap(f)(jax.random.split(k, n), o))(act, n)

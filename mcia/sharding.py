@@ -37,6 +37,9 @@ REQUEST_VAR = "MCIA_DISTRIBUTED"
 # Seconds after which a silent process counts as dead (heartbeats) and a process that stopped
 # waits no longer for the others (shutdown): past it the run ends with JAX's error, not a hang.
 PEER_TIMEOUT_VAR, PEER_TIMEOUT_DEFAULT_S = "MCIA_PEER_TIMEOUT", 100
+# Seconds every process waits at the barrier of :func:`make_mesh` for the slowest to get there
+# (loading data, building a model): a dead peer is caught sooner, by the heartbeats.
+MESH_BARRIER_S = 1800
 # Cluster launchers JAX detects by itself; they start distributed JAX only with more than one task.
 SLURM_VARS = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
 OMPI_VARS = ("OMPI_MCA_orte_hnp_uri", "OMPI_COMM_WORLD_SIZE", "OMPI_COMM_WORLD_RANK")
@@ -160,7 +163,43 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
         raise ValueError(f"make_mesh: {n} devices asked for, only {len(devices)} available "
                          f"({devices[0].platform}); on CPU, force more with "
                          f"XLA_FLAGS=--xla_force_host_platform_device_count={n}")
-    return Mesh(np.array(devices[:n]), (BATCH,), axis_types=(AxisType.Auto,))
+    mesh = Mesh(np.array(devices[:n]), (BATCH,), axis_types=(AxisType.Auto,))
+    _connect(mesh)
+    return mesh
+
+
+_connected: set[tuple[int, ...]] = set()  # device ids of the meshes whose collectives are connected
+
+
+def _connect(mesh: Mesh) -> None:
+    """Several processes: connect the mesh's cross-process collectives now, while every process
+    is at the same line.
+
+    On CPU the collectives go through gloo, whose communicator for a set of devices is made at
+    the first collective over it and waits only 30 s (hard-coded) for the other processes to
+    join. The first collective of a job comes after its first compile, and compile times differ
+    between processes (one reads the compilation cache, the other compiles; a loaded machine):
+    past 30 s the early process dies with "Gloo context initialization failed". So every process
+    waits at a coordination-service barrier (:data:`MESH_BARRIER_S`), then runs one small sum over
+    the mesh, which makes the communicator that the job's collectives over these devices reuse.
+    One process, or a mesh within one process: nothing to do."""
+    if jax.process_count() == 1 or len({d.process_index for d in mesh.devices.flat}) == 1:
+        return
+    from jax._src import distributed  # the coordination client: the only barrier that takes a timeout
+
+    ids = tuple(int(d.id) for d in mesh.devices.flat)
+    if ids in _connected:
+        return  # every process made this mesh before, in the same order: connected then
+    _connected.add(ids)
+    distributed.global_state.client.wait_at_barrier(f"mcia_mesh_{'_'.join(map(str, ids))}", MESH_BARRIER_S * 1000)
+    local = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+    if local == 0:
+        return  # no device of this process in the mesh: not part of its communicator
+    ones = jax.make_array_from_process_local_data(batch_sharding(mesh), np.ones((local,), np.float32))
+    total = jax.jit(lambda x: x.sum(), out_shardings=replicated(mesh))(ones)
+    if float(jax.device_get(total.addressable_data(0))) != mesh.devices.size:
+        raise RuntimeError(f"make_mesh: the sum over {mesh.devices.size} devices of ones gave "
+                           f"{float(jax.device_get(total.addressable_data(0)))}")
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:

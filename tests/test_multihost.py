@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import resource
 import signal
 import socket
@@ -89,6 +90,18 @@ def _spawn(procs: list, argv: list[str], env: dict, log: Path) -> subprocess.Pop
     return p
 
 
+def _story(logs: list[Path], chars: int = 2500) -> str:
+    """What each log said before the coordination service's shutdown noise began (its first
+    ``coordination_service`` line), tail-truncated: the cause, not the barrier's echo of it."""
+    parts = []
+    for log in logs:
+        text = log.read_text() if log.exists() else "(no log)"
+        cut = re.search(r"^.*coordination_service.*$", text, flags=re.M)
+        head, noise = (text[:cut.start()], len(text) - cut.start()) if cut else (text, 0)
+        parts.append(f"--- {log.name} ({noise} characters of coordination-service output after this):\n{head[-chars:]}")
+    return "\n".join(parts)
+
+
 def _wait(procs: list, timeout: float, logs: list[Path]) -> list[int]:
     """Exit codes of ``procs``; pytest.fail with the logs' tails when any is still running after
     ``timeout`` seconds (the context manager then kills it)."""
@@ -97,8 +110,7 @@ def _wait(procs: list, timeout: float, logs: list[Path]) -> list[int]:
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            tails = "\n".join(f"--- {log.name}:\n{log.read_text()[-2000:]}" for log in logs)
-            pytest.fail(f"still running after {timeout} s:\n{tails}")
+            pytest.fail(f"still running after {timeout} s:\n{_story(logs)}")
     return [p.returncode for p in procs]
 
 
@@ -181,7 +193,7 @@ def runs(tmp_path_factory):
         codes = _wait(procs, RUN_TIMEOUT_S, [log for _, log in runs])
     for code, (_, log) in zip(codes, runs):
         if code:
-            pytest.fail(f"worker {log.name} failed ({code}):\n{log.read_text()[-4000:]}")
+            pytest.fail(f"worker {log.name} failed ({code}):\n{_story([log], 4000)}")
     print(f"\nworkers (two processes and the one-process reference at once): {time.monotonic() - t0:.1f} s, "
           f"{_cpu_s() - c0:.1f} CPU s")
     results = [_load(result) for result, _ in runs]
@@ -253,7 +265,8 @@ def test_killed_process_ends_the_run(runs):
         deadline = time.monotonic() + RUN_TIMEOUT_S
         while not (out / "checkpoint.msgpack").exists():
             if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
-                pytest.fail("the run did not reach its first checkpoint:\n" + logs[0].read_text()[-3000:])
+                pytest.fail(f"the run did not reach its first checkpoint (exit codes {[p.poll() for p in procs]}):\n"
+                            + _story(logs))
             time.sleep(0.2)
         print(f"\nfirst checkpoint {time.monotonic() - t_start:.1f} s after the start")
         os.killpg(procs[1].pid, signal.SIGKILL)
@@ -279,7 +292,7 @@ def test_interrupted_process_ends_the_run(tmp_path):
         deadline = time.monotonic() + RUN_TIMEOUT_S
         while "ready" not in logs[1].read_text():
             if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
-                pytest.fail("the collective loop did not start:\n" + logs[1].read_text()[-3000:])
+                pytest.fail("the collective loop did not start:\n" + _story(logs))
             time.sleep(0.2)
         os.kill(procs[1].pid, signal.SIGINT)
         t_stop = time.monotonic()
@@ -291,7 +304,41 @@ def test_interrupted_process_ends_the_run(tmp_path):
     assert "done" not in logs[0].read_text(), "process 0 finished its loop without its peer"
 
 
+GLOO_JOIN_S = 30  # gloo waits this long (hard-coded) for the others when it makes a communicator
+
+
+def test_late_first_collective_joins(tmp_path):
+    """Process 1 reaches its first collective GLOO_JOIN_S + 8 s after process 0 (a slow compile:
+    one process reads the compilation cache, the other compiles). ``make_mesh`` connects the
+    collectives while both are at the same line, so the late one still joins (without it,
+    process 0 dies with "Gloo context initialization failed")."""
+    port, logs = _free_port(), [tmp_path / f"late_{pid}.log" for pid in range(2)]
+    with _children() as procs:
+        for pid in range(2):
+            _spawn(procs, [sys.executable, str(HERE), "late"], _env(1, port, pid), logs[pid])
+        codes = _wait(procs, RUN_TIMEOUT_S, logs)
+    assert codes == [0, 0], _story(logs)
+    for pid, log in enumerate(logs):
+        assert "joined [2.0, 2.0]" in log.read_text(), _story(logs)
+
+
 # =========================================================================== the worker
+
+
+def _late() -> None:
+    """make_mesh, then process 1 waits GLOO_JOIN_S + 8 s before the first collective of the job."""
+    from mcia import sharding
+
+    sharding.maybe_initialize_distributed()
+    import jax
+    import jax.numpy as jnp
+
+    mesh = sharding.make_mesh()
+    if jax.process_index() == 1:
+        time.sleep(GLOO_JOIN_S + 8)
+    x = jax.make_array_from_process_local_data(sharding.batch_sharding(mesh), np.ones((1,), np.float32))
+    total = jax.jit(lambda x: jnp.sum(x) * jnp.ones(2), out_shardings=sharding.replicated(mesh))
+    print("joined", sharding.to_host(total(x)).tolist(), flush=True)
 
 
 def _loop() -> None:
@@ -364,4 +411,4 @@ def _worker(model_path: str, out: str, written_dir: str, result_path: str) -> No
 
 
 if __name__ == "__main__":
-    _loop() if sys.argv[1:] == ["loop"] else _worker(*sys.argv[1:5])
+    {"loop": _loop, "late": _late}.get(sys.argv[1], lambda: _worker(*sys.argv[1:5]))()

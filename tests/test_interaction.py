@@ -577,6 +577,30 @@ def test_seam_jerk_energy_hand_made():
         E.EnvConfig(div_weight=-1.0)
 
 
+def test_tenure_earns_r_div_hand_made():
+    """div_tenure T: leaving a grouping after t clips earns min(t, T) / T of r_div, averaged over
+    the real members; T = 1 is eq. 15 as written (the whole bonus at every change)."""
+    memory = jnp.asarray([[3, 3, 3], [3, 3, 1], [2, 1, 2], [-1, -1, SC.NO_MEMORY]])  # newest first
+    np.testing.assert_array_equal(jax.jit(E.tenure)(memory), [3, 2, 1, 2])
+    np.testing.assert_array_equal(E.tenure(E.recent_mates(jnp.asarray([4, 4, 0]))), [2, 2, 2, 2])
+    np.testing.assert_array_equal(E.tenure(E.recent_mates(jnp.asarray([0, -1, -1]))), [1, 1, 1, 1])
+    share = jax.jit(E.tenure_share, static_argnums=1)
+    assert float(share(E.tenure(memory), 2, None)) == pytest.approx((1 + 1 + 0.5 + 1) / 4)
+    assert float(share(E.tenure(memory), 3, None)) == pytest.approx((1 + 2 / 3 + 1 / 3 + 2 / 3) / 4)
+    assert float(share(E.tenure(memory), 2, jnp.array([0.0, 0.0, 1.0, 0.0]))) == pytest.approx(0.5)
+    assert float(share(E.tenure(memory), 1, None)) == 1.0
+    # The reward: a novel change pays lambda_div x the share, a keep nothing.
+    f = jnp.arange(20, dtype=jnp.float32)[:, None, None]
+    four = jnp.asarray(np.asarray(rep.motion_to_features(jnp.broadcast_to(0.01 * f**2, (4, 20, NUM_JOINTS, 3)), None)))
+    recent = jnp.asarray([0, -1, -1])
+    r_new, parts = E.reward(four, 10, recent, jnp.int32(4), jnp.float32(1.0), 0.8, earned=jnp.float32(0.5))
+    r_keep, _ = E.reward(four, 10, recent, jnp.int32(0), jnp.float32(1.0), 0.8, earned=jnp.float32(0.5))
+    assert float(parts["r_div"]) == pytest.approx(0.5) and float(r_new - r_keep) == pytest.approx(0.4, abs=1e-6)
+    for bad in (0, 4):
+        with pytest.raises(ValueError, match="div_tenure"):
+            E.EnvConfig(div_tenure=bad)  # the novelty window (3) holds at most 3 clips of tenure
+
+
 def _action_with(partner) -> int:
     """The re-grouping whose partner table (local, -1 alone) is ``partner``."""
     return int(np.nonzero((G.PARTNER == np.asarray(partner)[None]).all(axis=1))[0][0])

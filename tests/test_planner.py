@@ -747,3 +747,33 @@ def test_scene_env_partner_novelty_follows_the_characters(scene_setup):
     for u in range(2):
         members = new.units[u]
         np.testing.assert_array_equal(obs.met[u], E.met_matrix(members, new.memory[members]))
+
+
+def test_scene_env_tenure_earns_the_novelty(scene_setup):
+    """``div_tenure=2``: a change after one clip together earns half of r_div, a change after two
+    clips the whole; tenure is read from each character's memory (fillers not counted)."""
+    _, params, reset, _ = scene_setup
+    env = E.SceneEnv(dataclasses.replace(SCENE_ENV, div_tenure=2))
+    step = jax.jit(env.step)
+    _, state = reset(KEY, params)
+    scene = state.scene
+    swap = jnp.array([1, 1], jnp.int32)  # new partners for every real character of unit 0
+    novel = np.asarray((SC.unit_recent(scene) != swap[:, None]).all(axis=1), np.float32)
+    assert novel[0] == 1.0
+    np.testing.assert_array_equal(E.tenure(scene.memory), np.ones(8))
+    _, _, _, _, early = step(jax.random.PRNGKey(5), state, swap, params)
+    assert float(early["r_div"]) == pytest.approx(0.5 * novel.mean())
+    _, kept, _, _, _ = step(jax.random.PRNGKey(5), state, SC.unit_actions(scene.partner, scene.units), params)
+    later = kept.scene
+    real = np.asarray(later.real) > 0
+    np.testing.assert_array_equal(np.asarray(E.tenure(later.memory))[real], 2)
+    swap2 = jnp.asarray([_new_matching(later, u) for u in range(2)], jnp.int32)
+    novel2 = np.asarray((SC.unit_recent(later) != swap2[:, None]).all(axis=1), np.float32)
+    _, _, _, _, late = step(jax.random.PRNGKey(6), kept, swap2, params)
+    assert novel2.max() == 1.0 and float(late["r_div"]) == pytest.approx(novel2.mean())
+
+
+def _new_matching(scene, u: int) -> int:
+    """A matching unit ``u`` of ``scene`` has not used in its recent groupings (0 if none)."""
+    recent = np.asarray(SC.unit_recent(scene))[u]
+    return next((m for m in range(G.NUM_MATCHINGS) if m not in recent), 0)

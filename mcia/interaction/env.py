@@ -67,6 +67,9 @@ class EnvConfig:
     # words) or "partners" (someone gets a partner not met in the window; dancing alone is never novel)
     novelty: str = "grouping"
     div_weight: float = 1.0  # lambda_div, the weight of r_div in r = r_smooth + lambda_div r_div (the paper: 1)
+    # clips a character's grouping must have lasted for leaving it to earn the whole r_div (a change
+    # after t clips earns min(t, div_tenure) / div_tenure of it); 1: always whole, the paper's eq. 15
+    div_tenure: int = 1
 
     def __post_init__(self):
         if self.episode_clips < 1 or self.novelty_window < 1 or self.bank_size < 1:
@@ -76,6 +79,9 @@ class EnvConfig:
             raise ValueError(f"EnvConfig: scene_characters must be an even number >= 2 (pairs), got {self.scene_characters}")
         if self.novelty not in NOVELTY:
             raise ValueError(f"EnvConfig: novelty must be one of {NOVELTY}, got {self.novelty!r}")
+        if not 1 <= self.div_tenure <= self.novelty_window:
+            raise ValueError(f"EnvConfig: div_tenure must be in 1 .. novelty_window ({self.novelty_window}: "
+                             f"tenure is counted in the novelty memory), got {self.div_tenure}")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
 
@@ -209,6 +215,22 @@ def new_partner(members: jax.Array, memory: jax.Array, action: jax.Array, real: 
     return (paired & ~(memory == mate[:, None]).any(axis=-1)).any()
 
 
+def tenure(memory: jax.Array) -> jax.Array:
+    """Clips each character has been in its current grouping: the length of the run of its
+    newest memory entries equal to the newest (at most the memory's length). memory ``[..., K]``
+    newest first (a scene's ``[C, K]``, :func:`recent_mates`' ``[4, K]``). -> int ``[...]``."""
+    same = jnp.cumprod(memory == memory[..., :1], axis=-1)
+    return jnp.sum(same, axis=-1).astype(jnp.int32)
+
+
+def tenure_share(tenures: jax.Array, div_tenure: int, real: jax.Array | None = None) -> jax.Array:
+    """The share of r_div a change earns: the mean over (real) members of
+    ``min(tenure, div_tenure) / div_tenure``. tenures ``[4]``, real ``[4]`` (None: all). -> ``[]``."""
+    share = jnp.minimum(tenures, div_tenure).astype(jnp.float32) / div_tenure
+    real = jnp.ones_like(share) if real is None else jnp.asarray(real, jnp.float32)
+    return jnp.sum(share * real) / jnp.maximum(jnp.sum(real), 1.0)
+
+
 def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) -> jax.Array:
     """Two bank windows placed in the world: pair 0 at the origin, pair 1 ``pair_distance`` away
     in a random direction, each with a random heading. -> ``[4, W, 262]`` world features."""
@@ -225,13 +247,19 @@ def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) ->
 
 def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
            smooth_sigma2: jax.Array, div_weight: float = 1.0, real: jax.Array | None = None,
-           novel: jax.Array | None = None) -> tuple[jax.Array, dict]:
+           novel: jax.Array | None = None, earned: jax.Array | float = 1.0) -> tuple[jax.Array, dict]:
     """The planner's reward for a unit's new clip (eqs. 13-15): ``r = r_smooth + lambda_div r_div``
     (``div_weight`` = lambda_div; the paper's sum is lambda_div = 1),
 
         r_smooth = exp(-D / sigma^2)                                              (eq. 14)
         D = mean over (real) characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
-        r_div = 1 if action is novel, else 0                                      (eq. 15)
+        r_div = s if action is novel, else 0                                      (eq. 15)
+        s = mean over (real) members of min(tenure, T) / T     (``earned``; T = EnvConfig.div_tenure)
+
+    with tenure the clips each member has spent in the grouping it leaves (:func:`tenure`). T = 1
+    (the default) gives s = 1: eq. 15 as the paper writes it. With T > 1, re-grouping every
+    t <= T clips earns novelty at the same rate 1 / T a clip, so the kept clips' smoother seams
+    decide, and the best a planner can do is keep its partners T clips, then change.
 
     "Novel" is by default eq. 15 read literally: the re-grouping is not among the unit's recent
     groupings ``recent``; ``novel`` (bool) overrides it (``EnvConfig.novelty = "partners"``:
@@ -246,7 +274,7 @@ def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
     d = jnp.sum(energy * real) / jnp.maximum(jnp.sum(real), 1.0)
     r_smooth = jnp.exp(-d / smooth_sigma2)
     novel = ~(recent == action).any() if novel is None else novel
-    r_div = jnp.asarray(novel).astype(jnp.float32)
+    r_div = jnp.asarray(novel).astype(jnp.float32) * jnp.asarray(earned, jnp.float32)
     return r_smooth + div_weight * r_div, {"r_smooth": r_smooth, "r_div": r_div, "seam_jerk": d}
 
 
@@ -315,8 +343,9 @@ class InteractionEnv:
         clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
         novel = (new_partner(jnp.arange(4), recent_mates(state.recent), action)
                  if self.config.novelty == "partners" else None)
+        earned = tenure_share(tenure(recent_mates(state.recent)), self.config.div_tenure)
         r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2,
-                          self.config.div_weight, novel=novel)
+                          self.config.div_weight, novel=novel, earned=earned)
         # The seam as the model made it (before seam blending), for measuring what the reward sees.
         parts["seam_jerk_raw"] = jnp.mean(seam_jerk_energy(rep.features_to_positions(clip.raw_windows), space.observed))
         recent = jnp.concatenate([action[None], state.recent[:-1]])
@@ -419,8 +448,10 @@ class SceneEnv(InteractionEnv):
         real = scene.real[scene.units]  # [U, 4]
         novel = (jax.vmap(new_partner)(scene.units, scene.memory[scene.units], actions, real)
                  if c.novelty == "partners" else None)
-        r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0, 0 if novel is not None else None))(
-            made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight, real, novel)
+        earned = jax.vmap(tenure_share, in_axes=(0, None, 0))(tenure(scene.memory)[scene.units], c.div_tenure, real)
+        r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0, 0 if novel is not None else None, 0))(
+            made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight, real, novel,
+            earned)
         new = SC.reform_units(new)  # the units the next actions apply to, as rollout forms them
         done = new.clip >= c.episode_clips
         stepped = SceneState(new, state.episode_return + jnp.mean(r))

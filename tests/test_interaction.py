@@ -578,16 +578,17 @@ def test_seam_jerk_energy_hand_made():
 
 
 def test_tenure_earns_r_div_hand_made():
-    """div_tenure T: leaving a grouping after t clips earns min(t, T) / T of r_div, averaged over
-    the real members; T = 1 is eq. 15 as written (the whole bonus at every change)."""
+    """div_tenure T: a change earns r_div times the share of real members that had been in their
+    grouping at least T clips; T = 1 is eq. 15 as written (the whole bonus at every change)."""
     memory = jnp.asarray([[3, 3, 3], [3, 3, 1], [2, 1, 2], [-1, -1, SC.NO_MEMORY]])  # newest first
     np.testing.assert_array_equal(jax.jit(E.tenure)(memory), [3, 2, 1, 2])
     np.testing.assert_array_equal(E.tenure(E.recent_mates(jnp.asarray([4, 4, 0]))), [2, 2, 2, 2])
     np.testing.assert_array_equal(E.tenure(E.recent_mates(jnp.asarray([0, -1, -1]))), [1, 1, 1, 1])
     share = jax.jit(E.tenure_share, static_argnums=1)
-    assert float(share(E.tenure(memory), 2, None)) == pytest.approx((1 + 1 + 0.5 + 1) / 4)
-    assert float(share(E.tenure(memory), 3, None)) == pytest.approx((1 + 2 / 3 + 1 / 3 + 2 / 3) / 4)
-    assert float(share(E.tenure(memory), 2, jnp.array([0.0, 0.0, 1.0, 0.0]))) == pytest.approx(0.5)
+    assert float(share(E.tenure(memory), 2, None)) == pytest.approx(3 / 4)
+    assert float(share(E.tenure(memory), 3, None)) == pytest.approx(1 / 4)
+    assert float(share(E.tenure(memory), 2, jnp.array([0.0, 0.0, 1.0, 0.0]))) == 0.0
+    assert float(share(E.tenure(memory), 2, jnp.array([1.0, 0.0, 1.0, 0.0]))) == pytest.approx(0.5)
     assert float(share(E.tenure(memory), 1, None)) == 1.0
     # The reward: a novel change pays lambda_div x the share, a keep nothing.
     f = jnp.arange(20, dtype=jnp.float32)[:, None, None]

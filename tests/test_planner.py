@@ -750,7 +750,7 @@ def test_scene_env_partner_novelty_follows_the_characters(scene_setup):
 
 
 def test_scene_env_tenure_earns_the_novelty(scene_setup):
-    """``div_tenure=2``: a change after one clip together earns half of r_div, a change after two
+    """``div_tenure=2``: a change after one clip together earns no r_div, a change after two
     clips the whole; tenure is read from each character's memory (fillers not counted)."""
     _, params, reset, _ = scene_setup
     env = E.SceneEnv(dataclasses.replace(SCENE_ENV, div_tenure=2))
@@ -762,7 +762,7 @@ def test_scene_env_tenure_earns_the_novelty(scene_setup):
     assert novel[0] == 1.0
     np.testing.assert_array_equal(E.tenure(scene.memory), np.ones(8))
     _, _, _, _, early = step(jax.random.PRNGKey(5), state, swap, params)
-    assert float(early["r_div"]) == pytest.approx(0.5 * novel.mean())
+    assert float(early["r_div"]) == 0.0
     _, kept, _, _, _ = step(jax.random.PRNGKey(5), state, SC.unit_actions(scene.partner, scene.units), params)
     later = kept.scene
     real = np.asarray(later.real) > 0

@@ -67,8 +67,8 @@ class EnvConfig:
     # words) or "partners" (someone gets a partner not met in the window; dancing alone is never novel)
     novelty: str = "grouping"
     div_weight: float = 1.0  # lambda_div, the weight of r_div in r = r_smooth + lambda_div r_div (the paper: 1)
-    # clips a character's grouping must have lasted for leaving it to earn the whole r_div (a change
-    # after t clips earns min(t, div_tenure) / div_tenure of it); 1: always whole, the paper's eq. 15
+    # clips a character's grouping must have lasted for leaving it to earn r_div (a change earns the
+    # share of the unit's real characters that had been together that long); 1: always, eq. 15 as written
     div_tenure: int = 1
 
     def __post_init__(self):
@@ -224,9 +224,9 @@ def tenure(memory: jax.Array) -> jax.Array:
 
 
 def tenure_share(tenures: jax.Array, div_tenure: int, real: jax.Array | None = None) -> jax.Array:
-    """The share of r_div a change earns: the mean over (real) members of
-    ``min(tenure, div_tenure) / div_tenure``. tenures ``[4]``, real ``[4]`` (None: all). -> ``[]``."""
-    share = jnp.minimum(tenures, div_tenure).astype(jnp.float32) / div_tenure
+    """The share of r_div a change earns: the share of (real) members whose grouping has lasted at
+    least ``div_tenure`` clips. tenures ``[4]``, real ``[4]`` (None: all). -> ``[]``."""
+    share = (tenures >= div_tenure).astype(jnp.float32)
     real = jnp.ones_like(share) if real is None else jnp.asarray(real, jnp.float32)
     return jnp.sum(share * real) / jnp.maximum(jnp.sum(real), 1.0)
 
@@ -254,12 +254,12 @@ def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
         r_smooth = exp(-D / sigma^2)                                              (eq. 14)
         D = mean over (real) characters, joints and frames seam-5 .. seam+5 of |acc[f+1] - acc[f]|^2
         r_div = s if action is novel, else 0                                      (eq. 15)
-        s = mean over (real) members of min(tenure, T) / T     (``earned``; T = EnvConfig.div_tenure)
+        s = share of the (real) members with tenure >= T          (``earned``; T = EnvConfig.div_tenure)
 
     with tenure the clips each member has spent in the grouping it leaves (:func:`tenure`). T = 1
-    (the default) gives s = 1: eq. 15 as the paper writes it. With T > 1, re-grouping every
-    t <= T clips earns novelty at the same rate 1 / T a clip, so the kept clips' smoother seams
-    decide, and the best a planner can do is keep its partners T clips, then change.
+    (the default) gives s = 1: eq. 15 as the paper writes it. With T > 1 a change earns the
+    novelty only when it ends a grouping that lasted T clips: re-grouping at every clip earns
+    nothing, every T clips earns 1 / T a clip, so keeping partners is part of what is paid for.
 
     "Novel" is by default eq. 15 read literally: the re-grouping is not among the unit's recent
     groupings ``recent``; ``novel`` (bool) overrides it (``EnvConfig.novelty = "partners"``:

@@ -13,7 +13,9 @@ Built-in defaults: the shipped two-character model, no files needed. Shows progr
 checkpoint after every chunk of updates (run the same command again to resume), the planner
 (``planner.msgpack``), ``learning_curve.csv`` and ``.png``, and prints, last, one JSON line with
 ``learned_return`` (greedy planner), ``learned_sampled_return`` (planner sampled), ``random_return``,
-``keep_partners_return`` (mean and ``*_stderr`` over
+``keep_partners_return``, ``hold_then_repair_return`` (a hand-made rule: keep partners
+``max(--div-tenure, 2)`` clips, then change to the least-met matching; what the reward pays a
+simple "dance a while, then change" planner) (mean and ``*_stderr`` over
 ``eval_episodes`` episodes on seeds never used in training), each policy's ``*_regroup_share``
 (the share of its steps that changed someone's partner) and ``*_action_histogram`` (how often it
 chose each of the 10 re-groupings), ``train_seconds`` and ``compile_seconds``.
@@ -49,7 +51,7 @@ EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any tra
 # What a resumed run may change: how long it trains, its evaluation, where it lives, on how many
 # devices (sharding moves the values, it does not change them).
 RESUMABLE_FIELDS = (("ppo", "num_updates"), ("eval_episodes",), ("out",), ("devices",))
-POLICIES = ("learned", "random", "keep_partners", "learned_sampled")
+POLICIES = ("learned", "random", "keep_partners", "learned_sampled", "hold_then_repair")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +84,18 @@ def keep_action(obs: E.Observation) -> jax.Array:
     """The re-grouping that keeps everyone's partner, from the observation's partner matrix."""
     partner = jnp.where(obs.partner.sum(axis=1) > 0, jnp.argmax(obs.partner, axis=1), -1)
     return jnp.argmax((jnp.asarray(G.PARTNER) == partner[None]).all(axis=1)).astype(jnp.int32)
+
+
+def hold_then_repair(obs: E.Observation, hold: int) -> jax.Array:
+    """A hand-made reference, not learned: keep everyone's partner until the current grouping has
+    lasted ``hold`` clips (its count in the unit's recent groupings), then change to the matching
+    whose pairs were grouped together least in the novelty window (not the current grouping).
+    What a simple "dance a while, then change partners" rule earns under the reward in use."""
+    keep = keep_action(obs)
+    partner = jnp.asarray(G.PARTNER)[: G.NUM_MATCHINGS]  # [3, 4]
+    met = jnp.sum(jnp.take_along_axis(obs.met, partner.T, axis=1), axis=0)  # [3] met pairs (x2) per matching
+    met = jnp.where(jnp.arange(G.NUM_MATCHINGS) == keep, jnp.inf, met)
+    return jnp.where(obs.recent[keep] >= hold, jnp.argmin(met), keep).astype(jnp.int32)
 
 
 def write_curve(rows: list[dict], out: Path) -> None:
@@ -200,7 +214,8 @@ def evaluate_policies(network, params, env, env_params, config: MainConfig) -> d
         return jax.lax.switch(index, [lambda: pi.mode().astype(jnp.int32),
                                       lambda: jax.random.randint(key, (), 0, n_actions),
                                       lambda: keep_action(obs),
-                                      lambda: pi.sample(seed=key).astype(jnp.int32)])
+                                      lambda: pi.sample(seed=key).astype(jnp.int32),
+                                      lambda: hold_then_repair(obs, max(config.env.div_tenure, 2))])
 
     @jax.jit
     def evaluate(index, key):

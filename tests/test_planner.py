@@ -579,7 +579,7 @@ def test_ppo_main_outputs(ppo_run):
     assert result["eval_episodes"] == 4
     # What each policy did: 4 episodes x 2 clips of actions; keeping partners never re-groups,
     # random re-grouping (1 in 10 keeps a given grouping) nearly always does.
-    for name in ("learned", "random", "keep_partners", "learned_sampled"):
+    for name in ("learned", "random", "keep_partners", "learned_sampled", "hold_then_repair"):
         hist = result[f"{name}_action_histogram"]
         assert len(hist) == G.NUM_ACTIONS and sum(hist) == 4 * 2, (name, hist)
         assert 0.0 <= result[f"{name}_regroup_share"] <= 1.0, name
@@ -598,6 +598,21 @@ def test_ppo_main_outputs(ppo_run):
     assert all(np.isfinite(float(r["mean_reward"])) for r in rows)
     ckpt_meta = ppo_run["checkpoint_meta"]
     assert len(ckpt_meta["rows"]) == 2 and ckpt_meta["config"]["ppo"]["num_updates"] == 2
+
+
+def test_hold_then_repair_hand_made():
+    """Keeps until the grouping is ``hold`` clips old, then the least-met other matching."""
+    from experiments.ppo import hold_then_repair
+
+    partner = jnp.zeros((4, 4)).at[0, 1].set(1).at[1, 0].set(1).at[2, 3].set(1).at[3, 2].set(1)  # (0,1),(2,3)
+    met = partner.at[0, 2].set(1).at[2, 0].set(1)  # 0 and 2 were grouped lately: matching 1 is "met"
+    obs = E.Observation(*(jnp.zeros(1),) * 4, partner=partner, recent=jnp.zeros(G.NUM_ACTIONS).at[0].set(1),
+                        progress=jnp.float32(0), met=met)
+    choose = jax.jit(hold_then_repair, static_argnums=1)
+    assert int(choose(obs, 2)) == 0  # one clip old: keep
+    older = obs._replace(recent=obs.recent.at[0].set(2))
+    assert int(choose(older, 2)) == 2  # two clips: (0,3),(1,2), the matching nobody met
+    assert int(choose(older, 3)) == 0
 
 
 def test_ppo_main_resumes_with_more_updates(ppo_run):

@@ -196,10 +196,9 @@ def _connect(mesh: Mesh) -> None:
     if local == 0:
         return  # no device of this process in the mesh: not part of its communicator
     ones = jax.make_array_from_process_local_data(batch_sharding(mesh), np.ones((local,), np.float32))
-    total = jax.jit(lambda x: x.sum(), out_shardings=replicated(mesh))(ones)
-    if float(jax.device_get(total.addressable_data(0))) != mesh.devices.size:
-        raise RuntimeError(f"make_mesh: the sum over {mesh.devices.size} devices of ones gave "
-                           f"{float(jax.device_get(total.addressable_data(0)))}")
+    total = float(jax.jit(lambda x: x.sum(), out_shardings=replicated(mesh))(ones).addressable_data(0))
+    if total != mesh.devices.size:
+        raise RuntimeError(f"make_mesh: the sum over {mesh.devices.size} devices of ones gave {total}")
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:

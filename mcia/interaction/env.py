@@ -226,9 +226,13 @@ def tenure(memory: jax.Array) -> jax.Array:
 def tenure_share(tenures: jax.Array, div_tenure: int, real: jax.Array | None = None) -> jax.Array:
     """The share of r_div a change earns: the share of (real) members whose grouping has lasted at
     least ``div_tenure`` clips. tenures ``[4]``, real ``[4]`` (None: all). -> ``[]``."""
-    share = (tenures >= div_tenure).astype(jnp.float32)
-    real = jnp.ones_like(share) if real is None else jnp.asarray(real, jnp.float32)
-    return jnp.sum(share * real) / jnp.maximum(jnp.sum(real), 1.0)
+    return real_mean((tenures >= div_tenure).astype(jnp.float32), real)
+
+
+def real_mean(values: jax.Array, real: jax.Array | None = None) -> jax.Array:
+    """Mean of ``values [4]`` over the real members (weights ``real [4]``; None: all four). -> ``[]``."""
+    real = jnp.ones_like(values) if real is None else jnp.asarray(real, values.dtype)
+    return jnp.sum(values * real) / jnp.maximum(jnp.sum(real), 1.0)
 
 
 def place_first_clip(key: jax.Array, params: EnvParams, pair_distance: float) -> jax.Array:
@@ -270,8 +274,7 @@ def reward(window: jax.Array, seam: int, recent: jax.Array, action: jax.Array,
     of the characters in D (None: all four; a scene's fillers are not real). -> (r, parts).
     """
     energy = seam_jerk_energy(rep.features_to_positions(window), seam)  # [4]
-    real = jnp.ones_like(energy) if real is None else jnp.asarray(real, energy.dtype)
-    d = jnp.sum(energy * real) / jnp.maximum(jnp.sum(real), 1.0)
+    d = real_mean(energy, real)
     r_smooth = jnp.exp(-d / smooth_sigma2)
     novel = ~(recent == action).any() if novel is None else novel
     r_div = jnp.asarray(novel).astype(jnp.float32) * jnp.asarray(earned, jnp.float32)
@@ -341,9 +344,9 @@ class InteractionEnv:
         history = state.window[:, -space.observed:]
         none = Targets(jnp.zeros((0, space.window, 2)), jnp.zeros((0,)))
         clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
-        novel = (new_partner(jnp.arange(4), recent_mates(state.recent), action)
-                 if self.config.novelty == "partners" else None)
-        earned = tenure_share(tenure(recent_mates(state.recent)), self.config.div_tenure)
+        memory = recent_mates(state.recent)
+        novel = new_partner(jnp.arange(4), memory, action) if self.config.novelty == "partners" else None
+        earned = tenure_share(tenure(memory), self.config.div_tenure)
         r, parts = reward(clip.windows, space.observed, state.recent, action, params.smooth_sigma2,
                           self.config.div_weight, novel=novel, earned=earned)
         # The seam as the model made it (before seam blending), for measuring what the reward sees.

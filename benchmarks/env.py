@@ -26,10 +26,18 @@ Scene clip: a scene of N characters whose windows are bank windows placed on the
 (everyone observed), one ``jit(scene.scene_clip)`` under random re-groupings, compiled ahead,
 warmed up and timed the same way.
 
+Rollouts: for each of ``--planners`` (``random``, ``learned`` = the built-in planner, greedy,
+``keep``, or a planner checkpoint), ``jit(scene.rollout)`` of ``--rollout-clips`` clips from that
+scene, the planner choosing every unit's re-grouping and the units re-formed before each clip as
+in ``experiments.generate``: the time a user's scene takes per clip, planner and unit forming
+included. A learned planner that re-pairs by matchings needs fewer groups than random
+re-groupings (2 per unit, not 2.8 on average), so its clips are cheaper.
+
 Prints, last, one JSON line: for the default space ``env_steps_per_s_<B>`` and ``scene_clip_s_<N>``
 (their compile seconds beside), ``realtime_factor_<N>`` (seconds of motion a clip makes per
 second of wall time); for the paper's the same keys prefixed ``paper_``; and ``speedup_env_<B>``,
-``speedup_scene_<N>`` (paper time / default time), the model used and both spaces' settings.
+``speedup_scene_<N>`` (paper time / default time); per planner ``rollout_clip_s_<planner>_<N>``
+and ``realtime_factor_<planner>_<N>`` (``paper_`` prefixed likewise); the model used and both spaces' settings.
 """
 
 from __future__ import annotations
@@ -67,6 +75,8 @@ class BenchConfig:
     sigma_windows: int = 32  # real windows sigma^2 is measured on
     seed: int = 0  # PRNG seed (same seed, same result)
     devices: int = 1  # devices the environments and a scene's units are split over (0: all available)
+    planners: tuple[str, ...] = ("random", "learned")  # rollouts timed per planner (empty: none)
+    rollout_clips: int = 4  # clips of each timed rollout
 
 
 def choose_model(config: BenchConfig):
@@ -181,12 +191,41 @@ def scene_point(net, bank, characters: int, space, config: BenchConfig, mesh=Non
             "clip_s": round(seconds, 3), "clips_timed": timed}
 
 
+def rollout_point(net, bank, characters: int, space, policy, config: BenchConfig, mesh=None) -> dict:
+    """Compile and time one ``jit(scene.rollout)`` of ``config.rollout_clips`` clips under ``policy``
+    from the placed scene of :func:`scene_point`. -> per-clip seconds and the groups generated."""
+    import jax
+
+    from mcia.interaction import groups as G
+    from mcia.interaction import scene as SC
+
+    scene = placed_scene(characters, bank, space, config.seed)
+    key = jax.random.PRNGKey(config.seed + 2 * characters)
+    roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.rollout_clips, policy, space, mesh=mesh))
+    t = time.perf_counter()
+    compiled = roll.lower(net, key, scene).compile()
+    compile_s = time.perf_counter() - t
+    out = {}
+
+    def run():
+        out["clips"] = jax.block_until_ready(compiled(net, key, scene))[1]
+
+    seconds, timed = timed_calls(run, config.scene_repeats)
+    # The groups the packed layout generates per clip: every slot the units' re-groupings fill.
+    actions = np.asarray(out["clips"].actions)  # [T, U]
+    groups = float(np.mean(np.sum(np.asarray(G.SLOT_VALID)[actions], axis=(1, 2))))
+    return {"compile_s": round(compile_s, 2), "clip_s": round(seconds / config.rollout_clips, 3),
+            "rollouts_timed": timed, "groups_per_clip": round(groups, 1)}
+
+
 def main(argv: list[str] | None = None) -> dict:
     from mcia.cli import parse_config
 
     config = parse_config(BenchConfig, argv, description=__doc__)
     if not config.envs or min(config.envs) < 1 or not config.characters or min(config.characters) < 2:
         raise ValueError(f"--envs must be >= 1 and --characters >= 2, got {config.envs} and {config.characters}")
+    if config.planners and config.rollout_clips < 1:
+        raise ValueError(f"--rollout-clips must be >= 1, got {config.rollout_clips}")
 
     import jax
     import jax.numpy as jnp
@@ -194,8 +233,10 @@ def main(argv: list[str] | None = None) -> dict:
     from mcia import sharding
     from mcia.interaction import env as E
     from mcia.interaction import scene as SC
+    from mcia.planner import policy_by_name
 
-    mesh = sharding.make_mesh(config.devices or None)
+    mesh = sharding.make_mesh(config.devices or None)  # first: it may start jax.distributed
+    policies = {name: policy_by_name(name) for name in config.planners}  # bad names fail before any work
     for batch in config.envs:
         sharding.check_divisible(batch, mesh, "--envs")
     mesh = mesh if sharding.mesh_size(mesh) > 1 else None
@@ -235,6 +276,16 @@ def main(argv: list[str] | None = None) -> dict:
             result[f"{prefix}scene_clip_s_{n}"] = point["clip_s"]
             result[f"{prefix}scene_compile_s_{n}"] = point["compile_s"]
             result[f"{prefix}realtime_factor_{n}"] = factor
+            for planner, policy in policies.items():
+                label = Path(planner).stem if planner.endswith(".msgpack") else planner
+                point = rollout_point(net, bank, n, sp, policy, config, mesh)
+                factor = round(sp.new / FPS / point["clip_s"], 3)
+                print(f"  rollout N={n}, {planner} planner: compile {point['compile_s']} s, {point['clip_s']} s a clip "
+                      f"({config.rollout_clips} clips, {point['groups_per_clip']} groups each): {factor}x real time",
+                      flush=True)
+                result[f"{prefix}rollout_clip_s_{label}_{n}"] = point["clip_s"]
+                result[f"{prefix}groups_per_clip_{label}_{n}"] = point["groups_per_clip"]
+                result[f"{prefix}realtime_factor_{label}_{n}"] = factor
     if config.paper:
         for batch in config.envs:
             result[f"speedup_env_{batch}"] = round(result[f"env_steps_per_s_{batch}"]

@@ -8,6 +8,9 @@ re-formed every clip, neighbours kept apart by the guidance; every unit is an ag
 planner. Every setting of ``PPOConfig`` (``--lr``, ``--envs``: scenes, ``--rollout-steps``, ...), of
 the environment (``--scene-characters``, ``--episode-clips``, ``--spacing``, ...) and of its interaction space (``--ddim-steps``,
 ``--tau``, ``--guidance-scale``, ``--seam-blend``, ``--order``, ...) is a flag; ``--help`` lists them.
+The reward per unit is r_smooth + r_div, the novelty earned only by leaving a partnership that
+lasted (``--novelty partners --div-tenure 2``, the defaults; ``--novelty grouping --div-tenure 1``
+is the paper's eq. 15 as written, ``mcia.interaction.env.PAPER_REWARD``).
 
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
 checkpoint after every chunk of updates (run the same command again to resume), the planner

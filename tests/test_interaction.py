@@ -503,7 +503,8 @@ SIGMA2 = 1e8  # the random tiny model's seam jerk D is ~1e7-1e8 (m/s^2)^2; keeps
 
 @pytest.fixture(scope="module")
 def env_setup(net):
-    env = E.InteractionEnv(E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, pair_distance=2.0))
+    env = E.InteractionEnv(E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, pair_distance=2.0,
+                                       **E.PAPER_REWARD))
     bank = jnp.asarray(np.stack([canonical_pair(), canonical_pair(speed=0.03)]))
     params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2))
     return env, params, jax.jit(env.reset), jax.jit(env.step)

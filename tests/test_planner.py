@@ -140,7 +140,8 @@ def denoiser_params():
 @pytest.fixture(scope="module")
 def env_setup(denoiser_params):
     net = make_net(tiny_apply, denoiser_params, STATS01, motion_type=0, null_type=TINY.null_motion_type)
-    env = E.InteractionEnv(E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, pair_distance=2.0))
+    env = E.InteractionEnv(E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, pair_distance=2.0,
+                                       **E.PAPER_REWARD))
     bank = jnp.asarray(np.stack([canonical_pair(W), canonical_pair(W, speed=0.03, sway=0.02)]))
     params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(SIGMA2))
     return env, params, jax.jit(env.reset), jax.jit(env.step)
@@ -651,7 +652,8 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
 # =========================================================================== the scene world
 
 
-SCENE_ENV = E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, scene_characters=6, spacing=2.0)
+SCENE_ENV = E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, scene_characters=6, spacing=2.0,
+                         **E.PAPER_REWARD)  # the tests by hand are of eqs. 13-15
 
 
 @pytest.fixture(scope="module")

@@ -49,6 +49,7 @@ SEAM_HALF = 5  # frames each side of the seam in r_smooth ("ten frames at the tr
 # planner in this same space.
 PLANNING_SPACE = SpaceConfig()
 NOVELTY = ("grouping", "partners")  # what r_div calls novel (EnvConfig.novelty)
+PAPER_REWARD = {"novelty": "grouping", "div_tenure": 1, "div_weight": 1.0}  # eqs. 13-15 as written (EnvConfig fields)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,12 +65,14 @@ class EnvConfig:
     bank_size: int = 32  # first-clip windows generated ahead of training
     matchings_only: bool = False  # only the three perfect matchings (no singles)
     # what r_div (eq. 15) calls novel: "grouping" (a re-grouping not used in the window, the paper's
-    # words) or "partners" (someone gets a partner not met in the window; dancing alone is never novel)
-    novelty: str = "grouping"
+    # words read literally) or "partners" (someone gets a partner not met in the window; dancing alone
+    # is never novel). The default with div_tenure 2 is the measured choice (docs/DECISIONS.md, "A
+    # novelty that has to be earned"); novelty "grouping", div_tenure 1 is the paper's reward.
+    novelty: str = "partners"
     div_weight: float = 1.0  # lambda_div, the weight of r_div in r = r_smooth + lambda_div r_div (the paper: 1)
     # clips a character's grouping must have lasted for leaving it to earn r_div (a change earns the
     # share of the unit's real characters that had been together that long); 1: always, eq. 15 as written
-    div_tenure: int = 1
+    div_tenure: int = 2
 
     def __post_init__(self):
         if self.episode_clips < 1 or self.novelty_window < 1 or self.bank_size < 1:

@@ -56,6 +56,9 @@ class GenerateConfig:
     spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
     facing: Literal["random", "centre", "same"] = "random"  # how the pairs face at the start
     reform_every: int = SC.REFORM_EVERY  # re-form the planning units by distance every this many clips (0: never)
+    # when re-forming, dancers who met in their last clips count as this many metres farther apart
+    # (0: distance alone, the paper's greedy strategy; > 0 mixes the crowd: see scene.form_units)
+    met_penalty_m: float = SC.MET_PENALTY_M
     space: SpaceConfig = SpaceConfig()
     video: Literal["gif", "mp4", "none"] = "gif"  # animation format (none: no animation)
     bvh: bool = True  # one BVH file per character
@@ -67,6 +70,8 @@ class GenerateConfig:
             raise ValueError(f"--clips must be at least 1, got {self.clips}")
         if self.reform_every < 0:
             raise ValueError(f"--reform-every must be at least 0 (0: never), got {self.reform_every}")
+        if not self.met_penalty_m >= 0.0:
+            raise ValueError(f"--met-penalty-m must be >= 0 metres, got {self.met_penalty_m}")
 
 
 def check_outputs(config: GenerateConfig) -> None:
@@ -111,7 +116,8 @@ def main(argv: list[str] | None = None) -> dict:
     if config.clips > 1:
         roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space,
                                                   progress=lambda i: bar.update(1),
-                                                  reform_every=config.reform_every))
+                                                  reform_every=config.reform_every,
+                                                  met_penalty_m=config.met_penalty_m))
         t_compile = time.time()
         roll = roll.lower(net, k_roll, scene).compile()
         compile_seconds = time.time() - t_compile

@@ -40,7 +40,7 @@ def rollout_fn(clips: int, reform_every: int):
     return jax.jit(lambda n, k, s: SC.rollout(n, k, s, clips, SC.random_policy, FAST, reform_every=reform_every))
 
 
-form = jax.jit(SC.form_units)
+form = jax.jit(SC.form_units, static_argnums=4)
 
 
 def action(*pairs) -> int:
@@ -73,6 +73,25 @@ def test_greedy_units_hand_made_with_pairs():
     real7 = real.copy()
     real7[7] = 0
     np.testing.assert_array_equal(form(hips, real7, partner), [[0, 3, 1, 2], [4, 5, 6, 7], [8, 9, 10, 11]])
+
+
+def test_met_penalty_mixes_units_hand_made():
+    """Pairs (0,1), (2,3), (4,5), (6,7) at x 0, 1, 5, 6. By distance alone: {(0,1), (2,3)} and
+    {(4,5), (6,7)}. If 0 and 2 met lately, a penalty of 10 m makes (2,3) cost 1 + 100 (squared)
+    against 25 for (4,5): the units mix; 3 m (1 + 9 < 25) does not. The met matrix is read from
+    the characters' memory as a scene holds it."""
+    xs = np.array([0.0, 0.0, 1.0, 1.0, 5.0, 5.0, 6.0, 6.0], np.float32)
+    hips = np.stack([xs, np.zeros_like(xs)], axis=-1)
+    partner = np.array([1, 0, 3, 2, 5, 4, 7, 6], np.int32)
+    real = np.ones(8)
+    memory = np.asarray(SC.fresh_memory(partner)).copy()
+    memory[0, 1], memory[2, 1] = 2, 0  # 0 and 2 danced together a clip ago
+    met = SC.met_matrix(jnp.arange(8), jnp.asarray(memory))
+    assert float(met[0, 2]) == 1.0 and float(met[0, 4]) == 0.0
+    by_distance = [[0, 1, 2, 3], [4, 5, 6, 7]]
+    np.testing.assert_array_equal(form(hips, real, partner), by_distance)
+    np.testing.assert_array_equal(form(hips, real, partner, met, 3.0), by_distance)
+    np.testing.assert_array_equal(form(hips, real, partner, met, 10.0), [[0, 1, 4, 5], [2, 3, 6, 7]])
 
 
 def test_a_pair_is_never_split():

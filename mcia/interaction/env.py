@@ -201,10 +201,7 @@ def recent_mates(recent: jax.Array) -> jax.Array:
     return jnp.where(recent[None, :] >= 0, mates, SC.NO_MEMORY).astype(jnp.int32)
 
 
-def met_matrix(members: jax.Array, memory: jax.Array) -> jax.Array:
-    """``[4, 4]`` 1 where member j is among the characters member i was grouped with in its
-    memory. members ``[4]`` identities (scene slots), memory ``[4, K]`` identities."""
-    return (memory[:, None, :] == members[None, :, None]).any(axis=-1).astype(jnp.float32)
+met_matrix = SC.met_matrix  # a unit's [4, 4] from its members and their memory
 
 
 def new_partner(members: jax.Array, memory: jax.Array, action: jax.Array, real: jax.Array | None = None) -> jax.Array:

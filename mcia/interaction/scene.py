@@ -57,6 +57,11 @@ PAIR_SPACING = 2.5  # metres between neighbouring pairs when a scene starts on i
 NO_MEMORY = -2  # a memory entry from before the character's first clip
 # Re-form the units before every clip: the most partners met of 0, 1, 2, 4 (docs/DECISIONS.md "Planning units").
 REFORM_EVERY = 1
+# When re-forming, dancers who met in their memory count as this many metres farther apart
+# (form_units). 0: distance alone, the paper's strategy; a swap's new couples, both at their unit's
+# centre, then re-form the same unit for ever. 3 m mixes the crowd at a measured cost in partner
+# distance and FID_i (docs/DECISIONS.md, "Units that mix").
+MET_PENALTY_M = 0.0
 
 
 def fresh_memory(partner: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
@@ -70,7 +75,8 @@ def capacity_for(characters: int) -> int:
     return 4 * max(1, math.ceil(characters / 4))
 
 
-def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array) -> jax.Array:
+def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array, met: jax.Array | None = None,
+               met_penalty_m: float = 0.0) -> jax.Array:
     """The greedy distance-based units, traceable (``jit``/``scan``, fixed shapes).
 
     The atoms are the current groups: a real character and its real partner (never split), or a
@@ -80,6 +86,10 @@ def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array) -> jax.Arra
     order is the order of placement (a pair's lower slot first).
 
     hips ``[C, 2]`` horizontal pelvis positions; real ``[C]``; partner ``[C]`` (-1 single).
+    met ``[C, C]`` (optional): 1 where two characters were grouped together lately; an atom one of
+    whose characters met one of the opening atom's counts as ``met_penalty_m`` metres farther
+    away (squared distances add), so a crowd whose units would re-form as before mixes instead
+    (0, the default: distance alone, the paper's strategy).
     -> units ``[C / 4, 4]`` slot indices, every slot exactly once.
     """
     c = hips.shape[0]
@@ -94,6 +104,13 @@ def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array) -> jax.Arra
     leader = real & ((mate < 0) | (slot < mate))  # one slot names each atom
     size = 1 + (mate >= 0)
     centre = jnp.where((mate >= 0)[:, None], 0.5 * (hips + hips[jnp.maximum(mate, 0)]), hips)
+    if met is None or met_penalty_m == 0.0:
+        atom_met = jnp.zeros((c, c), jnp.float32)
+    else:
+        chex.assert_shape(met, (c, c))
+        with_mate = lambda m: m | ((mate >= 0)[:, None] & m[jnp.maximum(mate, 0)])  # noqa: E731  rows: the atom's
+        rows = with_mate(jnp.asarray(met) > 0)
+        atom_met = with_mate(rows.T).T.astype(jnp.float32)  # [C, C] an atom's characters met the other's
     pos = jnp.arange(4)
 
     def put(row, count, atom, ok):
@@ -109,7 +126,7 @@ def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array) -> jax.Arra
         row = put(jnp.full((4,), -1, jnp.int32), 0, first, ok)
         count = jnp.where(ok, size[first], 0)
         placed = placed.at[first].set(placed[first] | ok)
-        distance = jnp.sum((centre - centre[first]) ** 2, axis=-1)
+        distance = jnp.sum((centre - centre[first]) ** 2, axis=-1) + met_penalty_m ** 2 * atom_met[first]
         for _ in range(3):  # at most three more atoms fill a unit
             fits = leader & ~placed & (size <= 4 - count) & ok
             near = jnp.argmin(jnp.where(fits, distance, jnp.inf))  # ties: the lowest slot
@@ -129,19 +146,28 @@ def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array) -> jax.Arra
     return flat.reshape(u, 4).astype(jnp.int32)
 
 
-def scene_units(scene: Scene) -> jax.Array:
+def met_matrix(members: jax.Array, memory: jax.Array) -> jax.Array:
+    """``[M, M]`` 1 where member j is among the characters member i was grouped with in its
+    memory (one of its last K clips, the current one included). members ``[M]`` identities
+    (scene slots; a unit's 4 or the whole scene's ``arange(C)``), memory ``[M, K]`` identities."""
+    return (memory[:, None, :] == members[None, :, None]).any(axis=-1).astype(jnp.float32)
+
+
+def scene_units(scene: Scene, met_penalty_m: float = MET_PENALTY_M) -> jax.Array:
     """The units :func:`form_units` makes of a running scene: its pairs at the last frame of
-    each character's window. -> ``[U, 4]``."""
-    return form_units(hips_xz(scene.window[:, -1:])[:, 0], scene.real, scene.partner)
+    each character's window (``met_penalty_m``: characters who met in their memory count as that
+    much farther apart). -> ``[U, 4]``."""
+    met = met_matrix(jnp.arange(scene.memory.shape[0]), scene.memory) if met_penalty_m else None
+    return form_units(hips_xz(scene.window[:, -1:])[:, 0], scene.real, scene.partner, met, met_penalty_m)
 
 
-def reform_units(scene: Scene, reform_every: int = REFORM_EVERY) -> Scene:
+def reform_units(scene: Scene, reform_every: int = REFORM_EVERY, met_penalty_m: float = MET_PENALTY_M) -> Scene:
     """The scene with its units re-formed (:func:`scene_units`) when its next clip's index
     (``scene.clip``) is a multiple of ``reform_every`` (static; 0: never), else unchanged."""
     if reform_every <= 0:
         return scene
     due = scene.clip % reform_every == 0
-    return scene._replace(units=jnp.where(due, scene_units(scene), scene.units))
+    return scene._replace(units=jnp.where(due, scene_units(scene, met_penalty_m), scene.units))
 
 
 def unit_recent(scene: Scene) -> jax.Array:
@@ -381,7 +407,8 @@ def clip_rotations(features: jax.Array) -> jax.Array:
 
 
 def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
-            mesh=None, progress=None, *, reform_every: int = REFORM_EVERY) -> tuple[Scene, SceneClips]:
+            mesh=None, progress=None, *, reform_every: int = REFORM_EVERY,
+            met_penalty_m: float = MET_PENALTY_M) -> tuple[Scene, SceneClips]:
     """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
 
     policy: pure ``(key, scene) -> actions [U]``. A unit holding a character in its first clip
@@ -390,7 +417,8 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
     progress: optional host function called with each finished clip's index (a progress bar).
     reform_every: static; before a clip whose index (``scene.clip``, 0 for the first after the
     start) is a multiple of it, the units are re-formed (:func:`scene_units`); 0: never. The
-    scene's ``units`` are the ones its last clip was generated with.
+    scene's ``units`` are the ones its last clip was generated with. met_penalty_m: static; see
+    :func:`form_units` (0: distance alone, the paper's strategy).
     """
     if reform_every < 0:
         raise ValueError(f"rollout: reform_every must be >= 0 clips, got {reform_every}")
@@ -398,7 +426,7 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
     def body(scene, k):
         if progress is not None:
             k, index = k
-        scene = reform_units(scene, reform_every)
+        scene = reform_units(scene, reform_every, met_penalty_m)
         k_pol, k_gen = jax.random.split(k)
         current = unit_actions(scene.partner, scene.units)
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)

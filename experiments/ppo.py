@@ -113,7 +113,7 @@ def write_curve(rows: list[dict], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (ax, ax_h) = plt.subplots(1, 2, figsize=(10, 4))
     x = [r["env_steps"] for r in rows]
     for key, label in (("mean_reward", "mean reward"), ("r_smooth", "r_smooth"), ("r_div", "r_div")):
         ax.plot(x, [r[key] for r in rows], label=label)
@@ -121,6 +121,15 @@ def write_curve(rows: list[dict], out: Path) -> None:
     ax.set_ylabel("per-step reward")
     ax.grid(alpha=0.3)
     ax.legend()
+    # The policy's entropy beside the two fixed policies': uniform random re-grouping (ln 10) and
+    # keeping partners (0).
+    ax_h.plot(x, [r["entropy"] for r in rows], label="learned (sampled)")
+    ax_h.axhline(math.log(G.NUM_ACTIONS), color="grey", ls="--", label=f"random (ln {G.NUM_ACTIONS})")
+    ax_h.axhline(0.0, color="grey", ls=":", label="keep partners")
+    ax_h.set_xlabel("environment steps")
+    ax_h.set_ylabel("policy entropy (nats)")
+    ax_h.grid(alpha=0.3)
+    ax_h.legend()
     fig.tight_layout()
     fig.savefig(out / "learning_curve.png", dpi=110)
     plt.close(fig)

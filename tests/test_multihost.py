@@ -285,9 +285,9 @@ def test_interrupted_process_ends_the_run(tmp_path):
     """Ctrl-C (SIGINT) in one process: it stops at the exit barrier while the other waits in a
     collective for it, a deadlock until the shutdown timeout (MCIA_PEER_TIMEOUT) ends both.
     A small collective loop (``_loop``), not the whole job: the mechanism is the distributed start's.
-    Once in a full suite run here a SIGINT had no visible effect for 45 s (no KeyboardInterrupt,
-    both still looping; never reproduced alone or under load), so Ctrl-C is pressed again, as a
-    user would, when the first shows nothing within ``PEER_TIMEOUT_S``; the count is printed."""
+    The loop restores Python's SIGINT handler: a suite started in the background by a
+    non-interactive shell passes an ignored SIGINT down to every child (Ctrl-C cannot reach such
+    a process at all), which made this test fail there with both loops running to the end."""
     port, logs = _free_port(), [tmp_path / f"loop_{pid}.log" for pid in range(2)]
     with _children() as procs:
         for pid in range(2):
@@ -297,16 +297,11 @@ def test_interrupted_process_ends_the_run(tmp_path):
             if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
                 pytest.fail("the collective loop did not start:\n" + _story(logs))
             time.sleep(0.2)
-        t_stop, presses = time.monotonic(), 0
-        while presses < 3 and procs[1].poll() is None and "KeyboardInterrupt" not in logs[1].read_text():
-            os.kill(procs[1].pid, signal.SIGINT)
-            presses += 1
-            seen = time.monotonic() + PEER_TIMEOUT_S
-            while time.monotonic() < seen and procs[1].poll() is None and "KeyboardInterrupt" not in logs[1].read_text():
-                time.sleep(0.2)
+        os.kill(procs[1].pid, signal.SIGINT)
+        t_stop = time.monotonic()
         codes = _wait(procs, KILL_BOUND_S, logs)
         took = time.monotonic() - t_stop
-    print(f"\nboth processes stopped {took:.1f} s after the first SIGINT to process 1 ({presses} sent; exit {codes})")
+    print(f"\nboth processes stopped {took:.1f} s after SIGINT to process 1 (exit {codes})")
     assert all(code != 0 for code in codes), codes
     assert "KeyboardInterrupt" in logs[1].read_text()
     assert "done" not in logs[0].read_text(), "process 0 finished its loop without its peer"
@@ -351,6 +346,7 @@ def _late() -> None:
 
 def _loop() -> None:
     """Start jax.distributed and run a cross-process all-reduce every 0.1 s for a minute."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C raises, even if the launcher ignored it
     from mcia import sharding
 
     sharding.maybe_initialize_distributed()

@@ -576,6 +576,8 @@ def test_seam_jerk_energy_hand_made():
         assert float(r_new - r_old) == pytest.approx(weight, abs=1e-6)  # only r_div differs
     with pytest.raises(ValueError, match="div_weight"):
         E.EnvConfig(div_weight=-1.0)
+    with pytest.raises(ValueError, match="met_penalty_m"):
+        E.EnvConfig(met_penalty_m=-1.0)
 
 
 def test_tenure_earns_r_div_hand_made():

@@ -61,6 +61,8 @@ class EnvConfig:
     novelty_window: int = G.NOVELTY_WINDOW  # previous groupings r_div (eq. 15) compares with
     scene_characters: int = 16  # SceneEnv: characters of a training scene (Table 1's larger size; 4: one unit)
     spacing: float = SC.PAIR_SPACING  # SceneEnv: metres between neighbouring pairs at reset (evaluation's grid)
+    # SceneEnv: when units re-form, dancers who met count as this many metres farther apart (0: distance alone)
+    met_penalty_m: float = SC.MET_PENALTY_M
     pair_distance: float = 1.5  # InteractionEnv: metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
     matchings_only: bool = False  # only the three perfect matchings (no singles)
@@ -85,6 +87,8 @@ class EnvConfig:
         if not 1 <= self.div_tenure <= self.novelty_window:
             raise ValueError(f"EnvConfig: div_tenure must be in 1 .. novelty_window ({self.novelty_window}: "
                              f"tenure is counted in the novelty memory), got {self.div_tenure}")
+        if not self.met_penalty_m >= 0:
+            raise ValueError(f"EnvConfig: met_penalty_m must be >= 0 metres, got {self.met_penalty_m}")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
 
@@ -455,7 +459,7 @@ class SceneEnv(InteractionEnv):
         r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0, 0 if novel is not None else None, 0))(
             made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight, real, novel,
             earned)
-        new = SC.reform_units(new)  # the units the next actions apply to, as rollout forms them
+        new = SC.reform_units(new, met_penalty_m=c.met_penalty_m)  # the units the next actions apply to, as rollout forms them
         done = new.clip >= c.episode_clips
         stepped = SceneState(new, state.episode_return + jnp.mean(r))
         info = {"r_smooth": jnp.mean(parts["r_smooth"]), "r_div": jnp.mean(parts["r_div"]),

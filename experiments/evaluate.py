@@ -74,6 +74,8 @@ class EvaluateConfig:
     cache: str = cache_field()  # dataset cache directory
     space: SpaceConfig = E.PLANNING_SPACE  # the space the planner was trained in
     spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
+    # when units re-form, dancers who met count as this many metres farther apart (0: distance alone)
+    met_penalty_m: float = SC.MET_PENALTY_M
     seed: int = 0  # PRNG seed of the episodes (the same keys for every method)
     devices: int = sharding.devices_field()  # devices the seeds are split over (0 = all available)
     versus_paper: bool = False  # also run in space.PAPER_SPACE and compare every quality statistic, paired
@@ -85,6 +87,8 @@ class EvaluateConfig:
         if self.seeds < 2 or self.clips < 2 or not self.characters or min(self.characters) < 2:
             raise ValueError(f"--seeds >= 2, --clips >= 2 and --characters >= 2 needed, got "
                              f"{self.seeds}, {self.clips}, {self.characters}")
+        if not self.met_penalty_m >= 0.0:
+            raise ValueError(f"--met-penalty-m must be >= 0 metres, got {self.met_penalty_m}")
 
 
 def paper_cell(method: str, key: str) -> str:
@@ -242,7 +246,8 @@ def main(argv: list[str] | None = None) -> dict:
             policy = policy_for(method, config.planner)
             keep = n == n_plot and method in ("Ours", "InterGen†")
             metrics, episodes, compile_s, run_s = run_method(net, method, n, config.clips, config.space, config.spacing,
-                                                             policy, keys, mesh, keep, radii=ref["bone_radii"])
+                                                             policy, keys, mesh, keep, radii=ref["bone_radii"],
+                                                             met_penalty_m=config.met_penalty_m)
             row = {"method": method, "characters": n, **EV.summarize(metrics, data_jerk, fid_reference),
                    "paper": PAPER_TABLE1.get(method)}
             rows.append(row)
@@ -262,7 +267,8 @@ def main(argv: list[str] | None = None) -> dict:
             del episodes
             if config.versus_paper:
                 paper, _, compile_s, run_s = run_method(net, method, n, config.clips, PAPER_SPACE, config.spacing,
-                                                        policy, keys, mesh, False, radii=ref["bone_radii"])
+                                                        policy, keys, mesh, False, radii=ref["bone_radii"],
+                                                        met_penalty_m=config.met_penalty_m)
                 rows.append({"method": method, "characters": n, "space": "paper",
                              **EV.summarize(paper, data_jerk, fid_reference)})
                 timing.setdefault(f"{method} (paper configuration)", {})[str(n)] = round(run_s / config.seeds, 3)

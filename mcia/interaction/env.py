@@ -435,7 +435,7 @@ class SceneEnv(InteractionEnv):
         window = placed.reshape((self.capacity,) + placed.shape[2:]) * jnp.asarray(real)[:, None, None]
         scene = scene._replace(window=window, observed=scene.real,  # fillers stay unplaced (zero)
                                memory=SC.fresh_memory(scene.partner, c.novelty_window))
-        scene = scene._replace(units=SC.scene_units(scene))
+        scene = scene._replace(units=SC.scene_units(scene, c.met_penalty_m))
         return scene_observations(scene, c.episode_clips), SceneState(scene, jnp.float32(0.0))
 
     def step_env(self, key: jax.Array, state: SceneState, actions: jax.Array, params: EnvParams):
@@ -459,7 +459,8 @@ class SceneEnv(InteractionEnv):
         r, parts = jax.vmap(reward, in_axes=(0, None, 0, 0, None, None, 0, 0 if novel is not None else None, 0))(
             made[scene.units], space.observed, recent, actions, params.smooth_sigma2, c.div_weight, real, novel,
             earned)
-        new = SC.reform_units(new, met_penalty_m=c.met_penalty_m)  # the units the next actions apply to, as rollout forms them
+        # The units the next actions apply to, as rollout forms them.
+        new = SC.reform_units(new, met_penalty_m=c.met_penalty_m)
         done = new.clip >= c.episode_clips
         stepped = SceneState(new, state.episode_return + jnp.mean(r))
         info = {"r_smooth": jnp.mean(parts["r_smooth"]), "r_div": jnp.mean(parts["r_div"]),

@@ -104,13 +104,15 @@ def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array, met: jax.Ar
     leader = real & ((mate < 0) | (slot < mate))  # one slot names each atom
     size = 1 + (mate >= 0)
     centre = jnp.where((mate >= 0)[:, None], 0.5 * (hips + hips[jnp.maximum(mate, 0)]), hips)
-    if met is None or met_penalty_m == 0.0:
-        atom_met = jnp.zeros((c, c), jnp.float32)
-    else:
+    penalty = None  # [C, C] squared metres added to atom j's distance from opener i
+    if met is not None and met_penalty_m > 0.0:
         chex.assert_shape(met, (c, c))
-        with_mate = lambda m: m | ((mate >= 0)[:, None] & m[jnp.maximum(mate, 0)])  # noqa: E731  rows: the atom's
-        rows = with_mate(jnp.asarray(met) > 0)
-        atom_met = with_mate(rows.T).T.astype(jnp.float32)  # [C, C] an atom's characters met the other's
+
+        def with_mate(m):  # row i also holds its mate's row: the atom's characters
+            return m | ((mate >= 0)[:, None] & m[jnp.maximum(mate, 0)])
+
+        atom_met = with_mate(with_mate(jnp.asarray(met) > 0).T).T  # an atom's characters met the other's
+        penalty = met_penalty_m ** 2 * atom_met.astype(jnp.float32)
     pos = jnp.arange(4)
 
     def put(row, count, atom, ok):
@@ -126,7 +128,9 @@ def form_units(hips: jax.Array, real: jax.Array, partner: jax.Array, met: jax.Ar
         row = put(jnp.full((4,), -1, jnp.int32), 0, first, ok)
         count = jnp.where(ok, size[first], 0)
         placed = placed.at[first].set(placed[first] | ok)
-        distance = jnp.sum((centre - centre[first]) ** 2, axis=-1) + met_penalty_m ** 2 * atom_met[first]
+        distance = jnp.sum((centre - centre[first]) ** 2, axis=-1)
+        if penalty is not None:
+            distance = distance + penalty[first]
         for _ in range(3):  # at most three more atoms fill a unit
             fits = leader & ~placed & (size <= 4 - count) & ok
             near = jnp.argmin(jnp.where(fits, distance, jnp.inf))  # ties: the lowest slot

@@ -1,7 +1,8 @@
 """How well models continue an observed prefix: the seam, measured per model (a training curve).
 
     python -m experiments.seam_curve --models runs/x/model_*.msgpack mcia/assets/salsa/model.msgpack
-                                     [--ddim-steps 20 8] [--windows 64] [--out out/seam_curve]
+                                     [--ddim-steps 20 8] [--decodes velocities positions]
+                                     [--windows 64] [--out out/seam_curve]
 
 For each model file, ``windows`` held-out windows of the model's own split (spread over the
 held-out pairs or sets) are sampled with their first ``observed_frames`` frames given and no
@@ -21,9 +22,16 @@ motion's own pelvis step one frame later (``generated_step_m``) and the distance
 generated pelvis from the data's (``first_frame_to_data_m``); and how much the generated motion
 moves at all (``joint_speed_m``: median per-frame displacement of every joint, m/frame).
 
+Each is measured as the sampler reads its final window (``--decodes``, ``SamplerConfig.decode``):
+``velocities`` (what scenes use: the joints move by the predicted velocities from the last
+observed frame, so the pelvis jump is small by construction and the jerk peak, FID and skating
+say how good the continuation is) and ``positions`` (the network's position channel as predicted:
+its seam jump says whether the model itself has learned to continue).
+
 Results are merged into ``out/seam_curve.json`` and ``out/seam_curve.csv`` (one row per model,
-DDIM steps and kind; a model already measured with the same settings is skipped, so the command
-can be rerun as checkpoints arrive), with ``seam_curve.png``: the seam jump against training step.
+DDIM steps, decode and kind; a model already measured with the same settings is skipped, so the command
+can be rerun as checkpoints arrive), with ``seam_curve.png``: the seam jump against training step
+(one line per kind, DDIM steps and decode).
 The same noise keys are used for every model, so the differences between checkpoints are the models'.
 """
 
@@ -54,8 +62,10 @@ from mcia.evaluation.held_out import held_out_windows, median_skeletons, window_
 from mcia.interaction.space import SpaceConfig
 
 KINDS = ("both", "one")
+DECODES = ("velocities", "positions")  # SamplerConfig.decode: what is used / the model's position channel as predicted
+LEGACY_DECODE = "positions"  # rows measured before the decode existed carry no "decode" key
 CSV_COLUMNS = (
-    "model", "step", "ddim_steps", "kind", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
+    "model", "step", "ddim_steps", "kind", "decode", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
     "first_frame_to_data_m", "joint_speed_m", "fid_k", "fid_g", "fid_i",
     "median_partner_hip_distance_m", "penetration_share", "foot_skating",
     "data_seam_jump_m", "data_seam_jump_body_m", "data_seam_jerk_peak", "data_mean_jerk", "data_joint_speed_m",
@@ -69,6 +79,9 @@ class SeamCurveConfig:
 
     models: tuple[str, ...] = (str(pretrained.DEFAULT_MODEL_PATH),)
     ddim_steps: tuple[int, ...] = (SamplerConfig.num_steps, 8)
+    # how the final window's positions are read (SamplerConfig.decode): "velocities" is what scenes
+    # use; "positions" shows the network's position channel as predicted (the undecoded seam)
+    decodes: tuple[str, ...] = DECODES
     windows: int = 64  # held-out windows of each kind
     observed_frames: int = SpaceConfig.observed  # H: the prefix given (the scene's observed clip)
     seam_half: int = seams.SEAM_HALF  # jerk entries each side of the seam's centre entry
@@ -85,6 +98,8 @@ class SeamCurveConfig:
             raise ValueError("--models: give at least one model file")
         if self.windows < 2:
             raise ValueError(f"--windows must be >= 2, got {self.windows}")
+        if not self.decodes or set(self.decodes) - set(DECODES):
+            raise ValueError(f"--decodes must be some of {list(DECODES)}, got {list(self.decodes)}")
         if not self.ddim_steps or min(self.ddim_steps) < 1:
             raise ValueError(f"--ddim-steps must be >= 1, got {list(self.ddim_steps)}")
         if self.seam_half < 0 or self.observed_frames < 2 + self.seam_half:
@@ -127,9 +142,12 @@ def data_reference(test: np.ndarray, h: int, half: int) -> dict:
     }
 
 
-def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]:
-    """Rows (one per DDIM steps and kind) for one model file; ``cache`` keeps the held-out data
-    per split between models."""
+def measure_model(path: str, config: SeamCurveConfig, cache: dict,
+                  todo: tuple[tuple[int, str], ...] | None = None) -> list[dict]:
+    """Rows (one per DDIM steps, decode and kind) for one model file; ``todo``: the (DDIM steps,
+    decode) settings to measure (None: all of ``config``'s); ``cache`` keeps the held-out data per
+    split between models."""
+    todo = settings(config) if todo is None else todo
     model = pretrained.load_model(path)
     meta = model.meta
     motion_type = pretrained.motion_type_index(model, config.motion_type or model.motion_types[0])
@@ -145,8 +163,8 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
     observed = rep.normalize(jnp.asarray(test[chosen]), model.stats)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), n)
     rows = []
-    for steps in config.ddim_steps:
-        sampler = SamplerConfig(num_steps=steps)  # raw seams: sample_batch blends nothing
+    for steps, decode in todo:
+        sampler = SamplerConfig(num_steps=steps, decode=decode)  # raw seams: sample_batch blends nothing
         for kind, (mask, persons) in kind_masks(n, frames, h).items():
             t0 = time.time()
             x0 = jax.block_until_ready(pretrained.sample_batch(model, keys, observed, mask, motion_type, sampler))
@@ -164,7 +182,7 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
             fids = {f"fid_{k[0]}": round(realism.fid(realism.gaussian_stats(v), data["features"][k]), 4)
                     for k, v in generated_features(positions, h).items()}  # fid_k, fid_g, fid_i
             row = {
-                "model": str(path), "step": meta.get("step"), "ddim_steps": steps, "kind": kind,
+                "model": str(path), "step": meta.get("step"), "ddim_steps": steps, "kind": kind, "decode": decode,
                 "windows": n, "seed": config.seed, "observed_frames": h, "seam_half": config.seam_half,
                 **{k: round(v, 6) for k, v in seam.items() if isinstance(v, float)},
                 "seam_jerk_peak_offset": seam["seam_jerk_peak_offset"],
@@ -181,7 +199,7 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
                 "data_windows": info["test_windows"],
                 "seconds": round(time.time() - t0, 1),
             }
-            print(f"{Path(path).name} step {row['step']} ddim {steps} {kind}: seam jump {row['seam_jump_m']:.3f} m "
+            print(f"{Path(path).name} step {row['step']} ddim {steps} {kind} {decode}: seam jump {row['seam_jump_m']:.3f} m "
                   f"(body {row['seam_jump_body_m']:.3f}; data {row['data_seam_jump_m']:.3f}; own next step "
                   f"{row['generated_step_m']:.3f}; to data {row['first_frame_to_data_m']:.3f}), joint speed "
                   f"{row['joint_speed_m']:.4f} (data {row['data_joint_speed_m']:.4f}), jerk peak "
@@ -193,6 +211,16 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict) -> list[dict]
     return rows
 
 
+def settings(config: SeamCurveConfig) -> tuple[tuple[int, str], ...]:
+    """Every (DDIM steps, decode) the config asks for, per model."""
+    return tuple((s, d) for s in config.ddim_steps for d in config.decodes)
+
+
+def row_setting(row: dict) -> tuple[str, int, str]:
+    """(model, DDIM steps, decode) of a result row."""
+    return row["model"], row["ddim_steps"], row.get("decode", LEGACY_DECODE)
+
+
 def _same_settings(row: dict, config: SeamCurveConfig) -> bool:
     settings = ("windows", "seed", "observed_frames", "seam_half")
     return all(row.get(k) == getattr(config, k) for k in settings)
@@ -201,7 +229,8 @@ def _same_settings(row: dict, config: SeamCurveConfig) -> bool:
 def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[str]:
     """``seam_curve.json`` (every row), ``seam_curve.csv`` (the scalar columns), ``seam_curve.png``
     (the rows measured with ``config``'s settings)."""
-    rows = sorted(rows, key=lambda r: (r["kind"], r["ddim_steps"], r["step"] if r["step"] is not None else -1, r["model"]))
+    rows = sorted(rows, key=lambda r: (r.get("decode", LEGACY_DECODE), r["kind"], r["ddim_steps"],
+                                       r["step"] if r["step"] is not None else -1, r["model"]))
     (out / "seam_curve.json").write_text(json.dumps({"rows": rows}, indent=1))
     with open(out / "seam_curve.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
@@ -219,12 +248,17 @@ def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[
         steps = sorted(set().union(*curves.values()))
         table = {"step": np.asarray(steps, float)}
         for run in curves:
-            for kind in KINDS:
-                for ddim in sorted({r["ddim_steps"] for r in rows}):
-                    by_step = {r["step"]: r["seam_jump_m"] for r in rows if str(Path(r["model"]).parent) == run
-                               and r["kind"] == kind and r["ddim_steps"] == ddim}
-                    name = f"{Path(run).name}: {kind}, {ddim} DDIM steps" if len(curves) > 1 else f"{kind}, {ddim} DDIM steps"
-                    table[name] = np.asarray([by_step.get(s, np.nan) for s in steps], float)
+            for decode in config.decodes:
+                for kind in KINDS:
+                    for ddim in sorted({r["ddim_steps"] for r in rows}):
+                        by_step = {r["step"]: r["seam_jump_m"] for r in rows if str(Path(r["model"]).parent) == run
+                                   and r["kind"] == kind and r["ddim_steps"] == ddim
+                                   and r.get("decode", LEGACY_DECODE) == decode}
+                        name = f"{kind}, {ddim} DDIM steps, {decode}"
+                        if len(curves) > 1:
+                            name = f"{Path(run).name}: {name}"
+                        if by_step:
+                            table[name] = np.asarray([by_step.get(s, np.nan) for s in steps], float)
         table["data"] = np.full(len(steps), rows[0]["data_seam_jump_m"])
         files.append(str(viz.plot_curves(table, out / "seam_curve.png", "step", [k for k in table if k != "step"],
                                          title="pelvis seam jump (median, no blending)", xlabel="training step of the run",
@@ -238,24 +272,26 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     previous = out / "seam_curve.json"
     rows = json.loads(previous.read_text())["rows"] if previous.is_file() else []
-    wanted = {(m, s) for m in config.models for s in config.ddim_steps}
-    done = {(r["model"], r["ddim_steps"]) for r in rows if _same_settings(r, config)}
+    wanted = {(str(m), s, d) for m in config.models for s, d in settings(config)}
+    done = {row_setting(r) for r in rows if _same_settings(r, config)}
     if config.redo:
-        rows = [r for r in rows if (r["model"], r["ddim_steps"]) not in wanted]
+        rows = [r for r in rows if row_setting(r) not in wanted]
         done = set()
     cache: dict = {}
     for path in config.models:
-        todo = tuple(s for s in config.ddim_steps if (str(path), s) not in done)
+        todo = tuple((s, d) for s, d in settings(config) if (str(path), s, d) not in done)
         if not todo:
             print(f"{path}: already measured (--redo to measure again)")
             continue
-        rows = [r for r in rows if not (r["model"] == str(path) and r["ddim_steps"] in todo)]
-        rows += measure_model(str(path), dataclasses.replace(config, ddim_steps=todo), cache)
+        rows = [r for r in rows if (r["model"], r["ddim_steps"], r.get("decode", LEGACY_DECODE))
+                not in {(str(path), s, d) for s, d in todo}]
+        rows += measure_model(str(path), config, cache, todo)
         write_results(out, rows, config)  # after every model: a long run keeps what it measured
     files = write_results(out, rows, config)
     summary = {"rows": len(rows), "files": files,
-               "measured": [{k: r[k] for k in ("model", "step", "ddim_steps", "kind", "seam_jump_m", "seam_jerk_peak")}
-                            for r in rows if (r["model"], r["ddim_steps"]) in wanted]}
+               "measured": [{k: r.get(k, LEGACY_DECODE) for k in ("model", "step", "ddim_steps", "decode", "kind",
+                                                                   "seam_jump_m", "seam_jerk_peak")}
+                            for r in rows if row_setting(r) in wanted]}
     print(json.dumps(summary))
     return summary
 

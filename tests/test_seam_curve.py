@@ -30,6 +30,8 @@ def test_bad_settings_are_clear_errors():
         SeamCurveConfig(observed_frames=6)
     with pytest.raises(ValueError, match="--models"):
         SeamCurveConfig(models=())
+    with pytest.raises(ValueError, match="--decodes must be some of"):
+        SeamCurveConfig(decodes=("rotations",))
 
 
 @pytest.mark.skipif(not DUETS.is_dir(), reason="../shared/data/cmu_duets not present")
@@ -46,9 +48,10 @@ def test_seam_curve_end_to_end(tmp_path, capsys):
             "--seam-half", "3", "--data", str(duets), "--cache", str(tmp_path / "cache")]
     seam_curve.main(argv)
     rows = json.loads((out / "seam_curve.json").read_text())["rows"]
-    assert [(r["kind"], r["ddim_steps"], r["step"]) for r in rows] == [("both", 2, 2), ("one", 2, 2)]
+    assert [(r["decode"], r["kind"], r["ddim_steps"], r["step"]) for r in rows] == [
+        ("positions", "both", 2, 2), ("positions", "one", 2, 2), ("velocities", "both", 2, 2), ("velocities", "one", 2, 2)]
     for r in rows:
-        for key in seam_curve.CSV_COLUMNS[4:]:
+        for key in seam_curve.CSV_COLUMNS[5:]:
             assert np.isfinite(r[key]), key
         assert len(r["seam_jerk_window"]) == 7
         # Real held-out dancers continue themselves: a pelvis step of a few cm, a smooth seam.
@@ -56,8 +59,14 @@ def test_seam_curve_end_to_end(tmp_path, capsys):
         # An untrained model does not continue anything: decoded from its velocities the pelvis
         # starts where the prefix ends, but the motion stops (a seam jerk far above the data's).
         assert r["seam_jerk_peak"] > 3 * r["data_seam_jerk_peak"], (r["seam_jerk_peak"], r["data_seam_jerk_peak"])
+    # Its position channel, read as predicted, does not start where the prefix ends; decoded, it does.
+    jump = {(r["decode"], r["kind"]): r["seam_jump_m"] for r in rows}
+    for kind in ("both", "one"):
+        assert jump["positions", kind] > 3 * jump["velocities", kind], jump
     assert (out / "seam_curve.csv").read_text().splitlines()[0].startswith("model,step,ddim_steps,kind")
     capsys.readouterr()
     seam_curve.main(argv)  # measured already: skipped, the results kept
     assert "already measured" in capsys.readouterr().out
-    assert len(json.loads((out / "seam_curve.json").read_text())["rows"]) == 2
+    assert len(json.loads((out / "seam_curve.json").read_text())["rows"]) == 4
+    seam_curve.main(argv + ["--decodes", "positions"])  # a subset of what is there: nothing new
+    assert "already measured" in capsys.readouterr().out

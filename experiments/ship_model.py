@@ -7,7 +7,9 @@ Reads ``RUN/model.msgpack`` (EMA parameters) and ``RUN/log.csv``, adds what late
 record (command, steps, final losses, SHA-256 of the source files), writes
 ``OUT/model.msgpack``, ``OUT/TRAINING.md`` and ``OUT/reference.npz`` (the data's reference
 statistics for the tables: mean jerk, FID Gaussians, capsule radii; see
-``mcia.evaluation.reference``).
+``mcia.evaluation.reference``). With ``--seam-curve out/seam_curve/seam_curve.json`` (what
+``experiments.seam_curve`` wrote for the run's checkpoints), TRAINING.md also gets the curve of
+the seam metrics against training step.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from mcia.cli import command_flags, parse_config, run_main
 from mcia.data.dataset import prepare
 from mcia.diffusion import pretrained
+from mcia.diffusion.sampler import SamplerConfig
 from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import reference as REF
 from mcia.interaction.env import data_seam_sigma2
@@ -32,6 +35,42 @@ MAX_BYTES = 20 * 1024 * 1024
 class ShipConfig:
     run: str = "runs/salsa_w256"  # the training run's directory
     out: str = str(pretrained.DEFAULT_MODEL_PATH.parent)  # where the shipped model goes
+    # experiments.seam_curve's seam_curve.json; its rows of models in the run's directory go into
+    # TRAINING.md ("" = none)
+    seam_curve: str = ""
+
+
+SEAM_COLUMNS = (("seam_jump_m", "pelvis seam jump (m)", 3), ("seam_jerk_peak", "seam jerk peak", 3),
+                ("joint_speed_m", "joint speed (m/frame)", 4), ("foot_skating", "foot skating", 4),
+                ("median_partner_hip_distance_m", "partner hip (m)", 2), ("penetration_share", "penetration", 3),
+                ("fid_k", "FID_k", 1), ("fid_g", "FID_g", 1))
+
+
+def seam_curve_table(path: Path, run: Path) -> str:
+    """A markdown table of the seam-curve rows (``experiments.seam_curve``) of the models that lie
+    in ``run`` (its checkpoints), at the sampler's default DDIM steps, with the data's values."""
+    from experiments.seam_curve import LEGACY_DECODE
+
+    if not path.is_file():
+        raise FileNotFoundError(f"--seam-curve {path}: no such file (experiments.seam_curve writes it)")
+    steps = SamplerConfig().num_steps
+    rows = [r for r in json.loads(path.read_text())["rows"]
+            if Path(r["model"]).resolve().parent == run.resolve() and r["ddim_steps"] == steps and r["step"] is not None]
+    if not rows:
+        raise ValueError(f"--seam-curve {path}: no rows of models in {run} at {steps} DDIM steps")
+    rows.sort(key=lambda r: (r.get("decode", LEGACY_DECODE) != "velocities", r["kind"], r["step"]))
+    head = "| decode | kind | step | " + " | ".join(name for _, name, _ in SEAM_COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (3 + len(SEAM_COLUMNS))]
+    for r in rows:
+        lines.append(f"| {r.get('decode', LEGACY_DECODE)} | {r['kind']} | {r['step']} | "
+                     + " | ".join(f"{r[k]:.{d}f}" for k, _, d in SEAM_COLUMNS) + " |")
+    data = {k: rows[0].get(f"data_{k}") for k, _, _ in SEAM_COLUMNS}
+    lines.append("| data | held-out | – | " + " | ".join("" if data[k] is None else f"{data[k]:.{d}f}" for k, _, d in SEAM_COLUMNS)
+                 + " |")
+    return (f"\nSeam metrics against training step (`python -m experiments.seam_curve`, {rows[0].get('windows')} held-out "
+            f"windows, {steps} DDIM steps, no blending; \"velocities\" is how scenes read a clip, \"positions\" the "
+            f"network's position channel as predicted; the data's mean jerk is {rows[0]['data_mean_jerk']:.3f}):\n\n"
+            + "\n".join(lines) + "\n")
 
 
 def training_command(train_config: dict) -> str:
@@ -42,6 +81,7 @@ def training_command(train_config: dict) -> str:
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(ShipConfig, argv, description=__doc__)
     run = Path(config.run)
+    seams = seam_curve_table(Path(config.seam_curve), run) if config.seam_curve else ""  # before anything is written
     model = pretrained.load_model(run / "model.msgpack")
     meta = model.meta
     tc = meta["train_config"]
@@ -92,7 +132,7 @@ Trained with
 {base_lines}
 (resumable: the same command continues from `runs/.../checkpoint.msgpack`), then shipped with
 
-    python -m experiments.ship_model --run {config.run}
+    python -m experiments.ship_model --run {config.run}{f" --seam-curve {config.seam_curve}" if config.seam_curve else ""}
 
 - model: {json.dumps(dataclasses.asdict(model.config))}
 - motion types: {list(model.motion_types)} (null type for classifier-free guidance: {model.null_motion_type})
@@ -111,7 +151,7 @@ Validation loss (EMA parameters) over training:
 | step | validation loss | validation MSE |
 |---|---|---|
 {curve}
-
+{seams}
 Source files (SHA-256):
 
 """ + "\n".join(f"    {v}  {k}" for k, v in sorted(record["source_sha256"].items())) + "\n")

@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
         base = pretrained.load_model(tc["init_from"]).meta
         base_cmd = base.get("training_command") or training_command(base.get("train_config", {}))
         base_lines = (f"\nstarting from the model (`{tc['init_from']}`, {base.get('steps', base.get('step'))} steps) "
-                      f"trained with\n\n    {base_cmd}\n\n{base.get('base_model', '')}")
+                      f"trained with\n\n    {base_cmd}\n\n{base.get('base_model', '')}").rstrip() + "\n"
     seam = SpaceConfig().observed
     sigma2 = data_seam_sigma2(dataset.train, seam)
     record = {

@@ -73,6 +73,18 @@ def seam_curve_table(path: Path, run: Path) -> str:
             + "\n".join(lines) + "\n")
 
 
+def check_base_is_another_run(base_meta: dict, train_config: dict) -> None:
+    """A fine-tuned run records the model it started from (``--init-from``, read from that file's
+    metadata). Shipping over that very file and shipping again would record the run as its own
+    base: refuse, naming the file."""
+    base_tc = base_meta.get("train_config", {})
+    if base_tc and base_tc.get("out") == train_config.get("out") and base_meta.get("step") == train_config.get("steps"):
+        raise ValueError(f"--init-from {train_config['init_from']}: that file is already this run's shipped model "
+                         f"(step {base_meta.get('step')}, out {base_tc.get('out')}), not the model it started from; "
+                         "re-shipping would record the run as its own base. Keep the shipped TRAINING.md, or restore "
+                         "the base model at that path first")
+
+
 def training_command(train_config: dict) -> str:
     """The command line that reproduces a run (non-default flags only) from its recorded config."""
     return " ".join(["python -m experiments.train_diffusion"] + command_flags(train_config_from_meta(train_config)))
@@ -95,6 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     base_lines = ""
     if tc.get("init_from"):
         base = pretrained.load_model(tc["init_from"]).meta
+        check_base_is_another_run(base, tc)
         base_cmd = base.get("training_command") or training_command(base.get("train_config", {}))
         base_lines = (f"\nstarting from the model (`{tc['init_from']}`, {base.get('steps', base.get('step'))} steps) "
                       f"trained with\n\n    {base_cmd}\n\n{base.get('base_model', '')}").rstrip() + "\n"

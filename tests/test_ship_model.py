@@ -40,3 +40,13 @@ def test_seam_curve_table_takes_the_runs_rows_at_the_default_steps(tmp_path):
         seam_curve_table(path, tmp_path / "elsewhere")
     with pytest.raises(FileNotFoundError, match="no such file"):
         seam_curve_table(tmp_path / "missing.json", run)
+
+
+def test_a_run_shipped_over_its_own_base_refuses_to_record_itself_as_base():
+    from experiments.ship_model import check_base_is_another_run
+
+    run = {"out": "runs/salsa_cont", "steps": 8000, "init_from": "mcia/assets/salsa/model.msgpack"}
+    check_base_is_another_run({"step": 1200, "train_config": {"out": "runs/salsa_prefix", "steps": 1200}}, run)
+    check_base_is_another_run({"step": 5000}, run)  # a base without a recorded config
+    with pytest.raises(ValueError, match="already this run's shipped model"):
+        check_base_is_another_run({"step": 8000, "train_config": {"out": "runs/salsa_cont", "steps": 8000}}, run)

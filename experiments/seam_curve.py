@@ -272,6 +272,7 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     previous = out / "seam_curve.json"
     rows = json.loads(previous.read_text())["rows"] if previous.is_file() else []
+    rows = [{"decode": LEGACY_DECODE, **r} for r in rows]  # rows from before the decode existed
     wanted = {(str(m), s, d) for m in config.models for s, d in settings(config)}
     done = {row_setting(r) for r in rows if _same_settings(r, config)}
     if config.redo:

@@ -236,7 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     from mcia.planner import policy_by_name
 
     mesh = sharding.make_mesh(config.devices or None)  # first: it may start jax.distributed
-    policies = {name: policy_by_name(name) for name in config.planners}  # bad names fail before any work
+    policies = {name: policy_by_name(name, flag="--planners") for name in config.planners}  # bad names fail first
     for batch in config.envs:
         sharding.check_divisible(batch, mesh, "--envs")
     mesh = mesh if sharding.mesh_size(mesh) > 1 else None

@@ -794,3 +794,13 @@ def _new_matching(scene, u: int) -> int:
     """A matching unit ``u`` of ``scene`` has not used in its recent groupings (0 if none)."""
     recent = np.asarray(SC.unit_recent(scene))[u]
     return next((m for m in range(G.NUM_MATCHINGS) if m not in recent), 0)
+
+
+def test_policy_by_name_names_the_flag_of_a_bad_name(tmp_path):
+    from mcia.planner import policy_by_name
+
+    assert callable(policy_by_name("random")) and callable(policy_by_name("keep"))
+    with pytest.raises(ValueError, match="--planner 'nobody': not 'learned', 'random', 'keep'"):
+        policy_by_name("nobody")
+    with pytest.raises(ValueError, match="--planners '.*missing.msgpack': not"):
+        policy_by_name(str(tmp_path / "missing.msgpack"), flag="--planners")

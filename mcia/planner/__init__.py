@@ -54,16 +54,17 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
     return policy
 
 
-def policy_by_name(planner: str, matchings_only: bool = False):
+def policy_by_name(planner: str, matchings_only: bool = False, flag: str = "--planner"):
     """A scene policy ``(key, scene) -> actions [U]`` by name: ``"learned"`` (the shipped planner,
     greedy), ``"random"`` (uniform re-groupings; ``matchings_only``: the three perfect matchings),
-    ``"keep"`` (everyone keeps their partner), or the path of a planner checkpoint."""
+    ``"keep"`` (everyone keeps their partner), or the path of a planner checkpoint; ``flag``: the
+    command-line flag a bad name is reported under."""
     if planner == "random":
         return lambda k, s: SC.random_policy(k, s, matchings_only)
     if planner == "keep":
         return SC.keep_policy
     path = DEFAULT_PLANNER_PATH if planner == "learned" else Path(planner)
     if not path.is_file():
-        raise ValueError(f"--planner {planner!r}: not 'learned', 'random', 'keep' or a planner checkpoint file")
+        raise ValueError(f"{flag} {planner!r}: not 'learned', 'random', 'keep' or a planner checkpoint file")
     return load_policy(path)
 

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcia import viz
-from mcia.cli import parse_config, run_main, recorded
+from mcia.cli import parse_config, portable, recorded, run_main
 from mcia.data.dataset import cache_field
 from mcia.diffusion import pretrained
 from mcia.evaluation import episodes as EV
@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> dict:
             f_ref, f_where = REF.reference_for(path, fighting, config.space.new, "", config.cache)
             f_jerk = float(f_ref["data_mean_jerk"])
             row = batched_row(name, fighting.net(), config.transfer_characters, f_ref, f"{name}_keyframes.png")
-            row["model"] = str(path)
+            row["model"] = portable(str(path))  # relative to the repository root when inside it
             row["motion_type"] = fighting.motion_types[0]
             rows.append(row)
             notes.append(f"transfer_fighting: the salsa-trained planner unchanged on `{path.name}` "

@@ -222,7 +222,7 @@ def config_from_dict(cls: type[T], values: dict) -> T:
     return cls(**kwargs)
 
 
-def _portable(value):
+def portable(value):
     """An absolute path inside the repository -> relative to its root; anything else unchanged."""
     if isinstance(value, str) and value.startswith("/"):
         try:
@@ -230,16 +230,16 @@ def _portable(value):
         except ValueError:
             return value
     if isinstance(value, dict):
-        return {k: _portable(v) for k, v in value.items()}
+        return {k: portable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(_portable(v) for v in value)
+        return type(value)(portable(v) for v in value)
     return value
 
 
 def recorded(config) -> dict:
     """``dataclasses.asdict(config)`` for a results file: absolute paths inside the repository are
     written relative to its root, so the file reads the same in any clone."""
-    return _portable(dataclasses.asdict(config))
+    return portable(dataclasses.asdict(config))
 
 
 def run_main(main: Callable[[], Any]) -> None:

@@ -87,8 +87,7 @@ class EvaluateConfig:
         if self.seeds < 2 or self.clips < 2 or not self.characters or min(self.characters) < 2:
             raise ValueError(f"--seeds >= 2, --clips >= 2 and --characters >= 2 needed, got "
                              f"{self.seeds}, {self.clips}, {self.characters}")
-        if not self.met_penalty_m >= 0.0:
-            raise ValueError(f"--met-penalty-m must be >= 0 metres, got {self.met_penalty_m}")
+        SC.check_met_penalty_m(self.met_penalty_m, "--met-penalty-m")
 
 
 def paper_cell(method: str, key: str) -> str:

@@ -70,8 +70,7 @@ class GenerateConfig:
             raise ValueError(f"--clips must be at least 1, got {self.clips}")
         if self.reform_every < 0:
             raise ValueError(f"--reform-every must be at least 0 (0: never), got {self.reform_every}")
-        if not self.met_penalty_m >= 0.0:
-            raise ValueError(f"--met-penalty-m must be >= 0 metres, got {self.met_penalty_m}")
+        SC.check_met_penalty_m(self.met_penalty_m, "--met-penalty-m")
 
 
 def check_outputs(config: GenerateConfig) -> None:

@@ -218,7 +218,7 @@ def settings(config: SeamCurveConfig) -> tuple[tuple[int, str], ...]:
 
 def row_setting(row: dict) -> tuple[str, int, str]:
     """(model, DDIM steps, decode) of a result row."""
-    return row["model"], row["ddim_steps"], row.get("decode", LEGACY_DECODE)
+    return row["model"], row["ddim_steps"], row["decode"]
 
 
 def _same_settings(row: dict, config: SeamCurveConfig) -> bool:
@@ -229,7 +229,7 @@ def _same_settings(row: dict, config: SeamCurveConfig) -> bool:
 def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[str]:
     """``seam_curve.json`` (every row), ``seam_curve.csv`` (the scalar columns), ``seam_curve.png``
     (the rows measured with ``config``'s settings)."""
-    rows = sorted(rows, key=lambda r: (r.get("decode", LEGACY_DECODE), r["kind"], r["ddim_steps"],
+    rows = sorted(rows, key=lambda r: (r["decode"], r["kind"], r["ddim_steps"],
                                        r["step"] if r["step"] is not None else -1, r["model"]))
     (out / "seam_curve.json").write_text(json.dumps({"rows": rows}, indent=1))
     with open(out / "seam_curve.csv", "w", newline="") as f:
@@ -253,7 +253,7 @@ def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[
                     for ddim in sorted({r["ddim_steps"] for r in rows}):
                         by_step = {r["step"]: r["seam_jump_m"] for r in rows if str(Path(r["model"]).parent) == run
                                    and r["kind"] == kind and r["ddim_steps"] == ddim
-                                   and r.get("decode", LEGACY_DECODE) == decode}
+                                   and r["decode"] == decode}
                         name = f"{kind}, {ddim} DDIM steps, {decode}"
                         if len(curves) > 1:
                             name = f"{Path(run).name}: {name}"
@@ -284,14 +284,13 @@ def main(argv: list[str] | None = None) -> dict:
         if not todo:
             print(f"{path}: already measured (--redo to measure again)")
             continue
-        rows = [r for r in rows if (r["model"], r["ddim_steps"], r.get("decode", LEGACY_DECODE))
-                not in {(str(path), s, d) for s, d in todo}]
+        rows = [r for r in rows if row_setting(r) not in {(str(path), s, d) for s, d in todo}]
         rows += measure_model(str(path), config, cache, todo)
         write_results(out, rows, config)  # after every model: a long run keeps what it measured
     files = write_results(out, rows, config)
     summary = {"rows": len(rows), "files": files,
-               "measured": [{k: r.get(k, LEGACY_DECODE) for k in ("model", "step", "ddim_steps", "decode", "kind",
-                                                                   "seam_jump_m", "seam_jerk_peak")}
+               "measured": [{k: r[k] for k in ("model", "step", "ddim_steps", "decode", "kind", "seam_jump_m",
+                                               "seam_jerk_peak")}
                             for r in rows if row_setting(r) in wanted]}
     print(json.dumps(summary))
     return summary

@@ -64,6 +64,12 @@ REFORM_EVERY = 1
 MET_PENALTY_M = 0.0
 
 
+def check_met_penalty_m(value: float, name: str) -> None:
+    """ValueError naming ``name`` (the flag or field) unless ``value`` is a penalty in metres >= 0."""
+    if not value >= 0.0:
+        raise ValueError(f"{name} must be >= 0 metres, got {value}")
+
+
 def fresh_memory(partner: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
     """``[C, K]`` holding only each character's current partner. partner ``[C]``."""
     partner = jnp.asarray(partner, jnp.int32)

@@ -122,3 +122,36 @@ def test_a_ramped_rigid_step_survives_decoding_and_leaves_the_seam():
     np.testing.assert_allclose(moved[:, :H + 1], 0.0, atol=1e-5)  # observed frames and the seam stay
     np.testing.assert_allclose(moved[:, H + ramp:], 0.01, atol=1e-4)  # the whole body, after the ramp
     assert np.all(np.diff(moved[:, H:H + ramp + 1, 0], axis=1) >= -1e-6)  # growing in between
+
+
+def test_foot_lock_holds_a_planted_foot_and_moves_the_body_about_it():
+    from mcia.data.skeleton import FOOT_JOINTS
+
+    stats = _stats()
+    truth = rep.motion_to_features(jnp.asarray(_walk()), None)  # rigid bodies sliding on the ground
+    # Person A's left ankle marked planted on every step, person B's feet never.
+    contacts = jnp.zeros((2, FRAMES, 4)).at[0, :, 0].set(1.0)
+    x = rep.normalize(truth.at[..., rep.CONTACTS].set(contacts), stats)
+    mask = jnp.zeros((2, FRAMES, 1)).at[:, :H].set(1.0)
+
+    def decode(lock):
+        out = jax.jit(lambda a, m: smp.integrate_velocities(a, m, stats, foot_lock=lock))(x, mask)
+        return np.asarray(rep.features_to_positions(rep.denormalize(out, stats)))
+
+    free, locked, half = decode(0.0), decode(1.0), decode(0.5)
+    ankle = FOOT_JOINTS[0]
+    walk = np.asarray(rep.features_to_positions(truth))
+    np.testing.assert_allclose(free, walk, atol=1e-4)  # no lock: the velocities as they are
+    # A's planted ankle stays on the ground where the prefix left it; its height follows the motion.
+    np.testing.assert_allclose(locked[0, H:, ankle, [0, 2]].T, np.repeat(walk[0, H - 1:H, ankle, [0, 2]].T, FRAMES - H, 0),
+                               atol=1e-4)
+    np.testing.assert_allclose(locked[0, :, :, 1], walk[0, :, :, 1], atol=1e-4)
+    # the body moved rigidly about it (the pose is the walk's); half a lock halves each step's slide.
+    np.testing.assert_allclose(locked[0] - locked[0, :, :1], walk[0] - walk[0, :, :1], atol=1e-4)
+    slide = lambda p: np.linalg.norm(np.diff(p[0, H - 1:, ankle, [0, 2]].T, axis=0), axis=-1)  # noqa: E731
+    np.testing.assert_allclose(slide(half), 0.5 * slide(free), atol=1e-4)
+    # B has no foot planted: untouched by any lock; observed frames untouched.
+    np.testing.assert_allclose(locked[1], free[1], atol=1e-5)
+    np.testing.assert_allclose(locked[:, :H], walk[:, :H], atol=1e-5)
+    with pytest.raises(ValueError, match="decode_foot_lock"):
+        smp.SamplerConfig(decode_foot_lock=1.5)

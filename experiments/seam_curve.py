@@ -29,8 +29,9 @@ say how good the continuation is) and ``positions`` (the network's position chan
 its seam jump says whether the model itself has learned to continue).
 
 Results are merged into ``out/seam_curve.json`` and ``out/seam_curve.csv`` (one row per model,
-DDIM steps, decode and kind; a model already measured with the same settings is skipped, so the command
-can be rerun as checkpoints arrive), with ``seam_curve.png``: the seam jump against training step
+DDIM steps, decode and kind; each row records the foot lock its decode had,
+``SamplerConfig.decode_foot_lock``; a model already measured with the same settings, lock included, is
+skipped, so the command can be rerun as checkpoints arrive), with ``seam_curve.png``: the seam jump against training step
 (one line per kind, DDIM steps and decode).
 The same noise keys are used for every model, so the differences between checkpoints are the models'.
 """
@@ -64,8 +65,9 @@ from mcia.interaction.space import SpaceConfig
 KINDS = ("both", "one")
 DECODES = ("velocities", "positions")  # SamplerConfig.decode: what is used / the model's position channel as predicted
 LEGACY_DECODE = "positions"  # rows measured before the decode existed carry no "decode" key
+LEGACY_FOOT_LOCK = 0.0  # rows measured before SamplerConfig.decode_foot_lock existed carry no such key
 CSV_COLUMNS = (
-    "model", "step", "ddim_steps", "kind", "decode", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
+    "model", "step", "ddim_steps", "kind", "decode", "decode_foot_lock", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
     "first_frame_to_data_m", "joint_speed_m", "fid_k", "fid_g", "fid_i",
     "median_partner_hip_distance_m", "penetration_share", "foot_skating",
     "data_seam_jump_m", "data_seam_jump_body_m", "data_seam_jerk_peak", "data_mean_jerk", "data_joint_speed_m",
@@ -183,6 +185,7 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict,
                     for k, v in generated_features(positions, h).items()}  # fid_k, fid_g, fid_i
             row = {
                 "model": str(path), "step": meta.get("step"), "ddim_steps": steps, "kind": kind, "decode": decode,
+                "decode_foot_lock": foot_lock(decode),
                 "windows": n, "seed": config.seed, "observed_frames": h, "seam_half": config.seam_half,
                 **{k: round(v, 6) for k, v in seam.items() if isinstance(v, float)},
                 "seam_jerk_peak_offset": seam["seam_jerk_peak_offset"],
@@ -221,9 +224,16 @@ def row_setting(row: dict) -> tuple[str, int, str]:
     return row["model"], row["ddim_steps"], row["decode"]
 
 
+def foot_lock(decode: str) -> float:
+    """The foot lock a window read with ``decode`` gets from the sampler's defaults (it only acts
+    when the velocities are integrated)."""
+    return SamplerConfig().decode_foot_lock if decode == "velocities" else 0.0
+
+
 def _same_settings(row: dict, config: SeamCurveConfig) -> bool:
     settings = ("windows", "seed", "observed_frames", "seam_half")
-    return all(row.get(k) == getattr(config, k) for k in settings)
+    return (all(row.get(k) == getattr(config, k) for k in settings)
+            and row.get("decode_foot_lock", LEGACY_FOOT_LOCK) == foot_lock(row["decode"]))
 
 
 def write_results(out: Path, rows: list[dict], config: SeamCurveConfig) -> list[str]:

@@ -70,3 +70,18 @@ def test_seam_curve_end_to_end(tmp_path, capsys):
     assert len(json.loads((out / "seam_curve.json").read_text())["rows"]) == 4
     seam_curve.main(argv + ["--decodes", "positions"])  # a subset of what is there: nothing new
     assert "already measured" in capsys.readouterr().out
+    # Each row records the foot lock its decode had; a velocities row measured with another lock
+    # (here: one from before the lock existed, no key) is measured again, the positions rows are not.
+    from mcia.diffusion.sampler import SamplerConfig
+
+    assert {(r["decode"], r["decode_foot_lock"]) for r in rows} == {
+        ("positions", 0.0), ("velocities", SamplerConfig().decode_foot_lock)}
+    data = json.loads((out / "seam_curve.json").read_text())
+    for r in data["rows"]:
+        del r["decode_foot_lock"]
+    (out / "seam_curve.json").write_text(json.dumps(data))
+    seam_curve.main(argv)
+    again = json.loads((out / "seam_curve.json").read_text())["rows"]
+    assert sorted((r["decode"], r.get("decode_foot_lock")) for r in again) == [
+        ("positions", None), ("positions", None),
+        ("velocities", SamplerConfig().decode_foot_lock), ("velocities", SamplerConfig().decode_foot_lock)]

@@ -65,8 +65,9 @@ class SamplerConfig:
     decode_anchor: float = 0.05  # measured in scenes: 0 drifts the poses (FID_g 147 against 19)
     decode_root_anchor: float = 0.02  # 0: new partners stay 1.85 m apart; 0.05: TS 0.069 against 0.053
     # Share of the planted feet's ground slide (feet the model's contact channel marks) taken off the
-    # whole body's integrated velocities (decode "velocities"; integrate_velocities). Measured in
-    # scenes: 0.5 halves PFC and FID_k and cuts skating 28 %; 1 doubles non-partner contact.
+    # whole body at each integrated step, before the pelvis's pull (decode "velocities";
+    # integrate_velocities). Measured in scenes (N = 16, random re-grouping): 0.5 cuts skating by a
+    # third, PFC by 59 % and halves FID_k; 1 (in the other two placements tried) doubles contact.
     decode_foot_lock: float = 0.5
 
     def __post_init__(self):
@@ -234,6 +235,7 @@ def integrate_velocities(x0: jnp.ndarray, mask: jnp.ndarray, stats: rep.NormStat
     step with no foot planted is unchanged. The pelvis's pull is left out of the lock because it
     is what brings new partners together (measured: locked too, they stay apart;
     docs/DECISIONS.md).
+
     Each generated frame's bones are then reset to the start frame's lengths (integration drifts
     them), and the generated frames' velocities to the new positions' differences (the last frame
     keeps its own). Observed frames are returned as they are. -> normalised ``[2, F, 262]``.

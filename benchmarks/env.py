@@ -130,6 +130,7 @@ def env_point(env, params, batch: int, config: BenchConfig, mesh=None) -> dict:
     import jax.numpy as jnp
 
     from mcia import sharding
+    from mcia.interaction import groups as G
 
     key = jax.random.PRNGKey(config.seed)
     k_reset, k_run = jax.random.split(key)
@@ -146,7 +147,7 @@ def env_point(env, params, batch: int, config: BenchConfig, mesh=None) -> dict:
 
     def one_step():
         k_act, k_step, carry["key"] = jax.random.split(carry["key"], 3)
-        acts = jax.random.randint(k_act, (batch,), 0, env.num_actions)
+        acts = jax.random.randint(k_act, (batch,), 0, G.NUM_ACTIONS)
         out = compiled(jax.random.split(k_step, batch), carry["state"], acts, params)
         jax.block_until_ready(out)
         carry["state"] = out[1]

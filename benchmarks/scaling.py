@@ -88,6 +88,7 @@ def measure(config: ScalingConfig, devices: int) -> dict:
     from benchmarks.env import placed_scene
     from mcia import sharding
     from mcia.interaction import env as E
+    from mcia.interaction import groups as G
     from mcia.interaction import scene as SC
 
     mesh = sharding.make_mesh(devices)
@@ -105,7 +106,7 @@ def measure(config: ScalingConfig, devices: int) -> dict:
 
     def inputs():
         k_act, k_step, carry["key"] = jax.random.split(carry["key"], 3)
-        actions = jax.random.randint(k_act, (config.envs,), 0, env.num_actions)
+        actions = jax.random.randint(k_act, (config.envs,), 0, G.NUM_ACTIONS)
         return sharding.shard_batch((jax.random.split(k_step, config.envs), actions), mesh)
 
     keys, actions = inputs()

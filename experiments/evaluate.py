@@ -98,8 +98,8 @@ def paper_cell(method: str, key: str) -> str:
 def table_markdown(rows: list[dict], claims: list[dict]) -> list[str]:
     lines = ["| method | N | TS ↓ (paper) | TS_raw ↓ | seam jump (m) | HD (m) ↑ (paper) | partner hip (m) | "
              "non-partner < 0.3 m | non-partner contact > 2 cm | foot skating (m/frame) | PFC ↓ | FID_k ↓ | FID_g ↓ | "
-             "FID_i ↓ | partner tenure (clips) | distinct partners | seeds |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "FID_i ↓ | partner tenure (clips) | distinct partners | with a real partner | seeds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['method']}{' [paper configuration]' if r.get('space') == 'paper' else ''} | {r['characters']} | "
@@ -108,7 +108,8 @@ def table_markdown(rows: list[dict], claims: list[dict]) -> list[str]:
             f"{fmt(r['partner_hip_distance_m'])} | {100 * r['non_partner_close_share']:.2f} % | "
             f"{100 * r['contact_depth_share']:.2f} % | {fmt(r['foot_skating'], digits=4)} | {fmt(r['PFC'], digits=2)} | "
             f"{fmt(r['FID_k'], digits=2)} | {fmt(r['FID_g'], digits=2)} | {fmt(r['FID_i'], digits=2)} | "
-            f"{fmt(r['partner_tenure_clips'], digits=2)} | {fmt(r['distinct_partners_mean'], digits=2)} | {r['seeds']} |")
+            f"{fmt(r['partner_tenure_clips'], digits=2)} | {fmt(r['distinct_partners_mean'], digits=2)} | "
+            f"{100 * r.get('partnered_share', float('nan')):.0f} % | {r['seeds']} |")
     lines += ["", "| claim | N | difference | 95 % interval | seeds | verdict |", "|---|---|---|---|---|---|"]
     for c in claims:
         lo, hi = c["ci95"]
@@ -289,7 +290,8 @@ def main(argv: list[str] | None = None) -> dict:
              "bodies) is more than 2 cm inside a non-partner's. PFC: EDGE's physical foot contact score (×10⁴) per "
              "one-clip window. FID_k / FID_g / FID_i: Fréchet distance of kinetic / geometric / interaction features "
              "of one-clip windows to the held-out data's, normalised by the data's statistics (Bailando). "
-             "Partner tenure: clips a partnership lasts; distinct partners: per character per episode.",
+             "Partner tenure: clips a partnership lasts; distinct partners: per character per episode; with a real "
+             "partner: the share of (clip, character) samples danced with a real partner, not a virtual one.",
              "",
              "Claims: the difference of the two methods' statistics on the same seeds and its 95 % seed-bootstrap "
              "interval; a claim holds only when the interval excludes 0 on the claimed side, else it is not shown.",

@@ -10,7 +10,8 @@ character, an animation (``--video gif|mp4|none``) with each current pair in its
 key-frame figure of a transition, and prints, last, one JSON line with
 ``characters``, ``frames``, ``hip_distance_m``, ``non_partner_close_share``, ``transitions``
 (pairs formed that did not dance together in the clip before), ``distinct_partners_mean`` (over
-the characters, how many different partners each had over the whole scene), ``seconds`` (all
+the characters, how many different partners each had over the whole scene), ``partnered_share``
+(the share of (clip, character) samples danced with a real partner, not a virtual one), ``seconds`` (all
 of it, compilation included), ``seconds_per_clip`` and ``realtime_factor`` (the clips after the
 first, compiled ahead: seconds of motion per second of wall time), ``rollout_compile_seconds`` and
 ``peak_memory_mb`` (the process's peak resident memory).
@@ -145,6 +146,7 @@ def main(argv: list[str] | None = None) -> dict:
                                                                      jnp.ones(n))),
         "transitions": int(sm.new_pairs(jnp.asarray(partner), jnp.ones(n))),
         "distinct_partners_mean": round(float(distinct_partners(partner).mean()), 3),
+        "partnered_share": round(float((partner >= 0).mean()), 4),  # (clip, character) with a real partner
         "seconds": round(seconds, 2),
     }
     if config.clips > 1:  # the clips after the first, compiled ahead: what a clip costs once running

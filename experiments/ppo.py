@@ -209,7 +209,7 @@ def save_planner(runner, env_params, config: MainConfig, model, out: Path) -> No
     planner_meta = {"kind": "planner", "planner": {"hidden": config.ppo.hidden, "layers": config.ppo.layers},
                     "smooth_sigma2": float(env_params.smooth_sigma2),
                     "episode_clips": config.env.episode_clips, "novelty_window": config.env.novelty_window,
-                    "matchings_only": config.env.matchings_only, "config": dataclasses.asdict(config),
+                    "actions": config.env.actions, "config": dataclasses.asdict(config),
                     "model_step": model.meta.get("step")}
     host_params = sharding.to_host(runner.train_state.params)
     if sharding.is_main_process():
@@ -219,12 +219,10 @@ def save_planner(runner, env_params, config: MainConfig, model, out: Path) -> No
 def evaluate_policies(network, params, env, env_params, config: MainConfig) -> dict:
     """Mean return and its standard error of each of ``POLICIES`` over ``eval_episodes`` episodes
     on keys never used in training: one compiled program, the policy chosen by index."""
-    n_actions = config.env.num_actions
-
     def policy(index, key, obs):
         pi, _ = network.apply(params, obs)
         return jax.lax.switch(index, [lambda: pi.mode().astype(jnp.int32),
-                                      lambda: jax.random.randint(key, (), 0, n_actions),
+                                      lambda: jax.random.randint(key, (), 0, G.NUM_ACTIONS),
                                       lambda: keep_action(obs),
                                       lambda: pi.sample(seed=key).astype(jnp.int32),
                                       lambda: hold_then_repair(obs, max(config.env.div_tenure, 2))])

@@ -214,4 +214,13 @@ def test_raw_ts_of_a_clip_with_a_known_jump_equals_the_hand_value():
     np.testing.assert_allclose(row["seam_jump_m"], 0.5 * 0.1, atol=1e-5)  # pelvis step, mean over transitions
     np.testing.assert_allclose(row["blend_offset_m"], 0.5 * 0.1, atol=1e-5)
     assert row["partner_tenure_clips"] == 3.0 and row["distinct_partners_mean"] == 1.0
+    assert row["partnered_share"] == 1.0
     np.testing.assert_allclose(row["partner_hip_distance_m"], 1.0, atol=1e-5)
+
+
+def test_partnered_share_counts_real_partners_only():
+    """Clips danced beside a virtual partner (or a filler) are not partnered: 4 of 9 real samples."""
+    partner = jnp.asarray([[1, 0, 3, 2], [2, -1, 0, -1], [-1, -1, -1, -1]])
+    real = jnp.broadcast_to(jnp.asarray([1.0, 1.0, 1.0, 0.0]), (3, 4))
+    share = jax.jit(EV.partnered_share)(partner, real)
+    np.testing.assert_allclose(share, 4 / 9, rtol=1e-6)

@@ -180,7 +180,8 @@ def synthetic_observation(seed: int) -> E.Observation:
     return E.Observation(per(2), per(2), per(2), per(66 * len(E.OBS_POSE_FRAMES)),
                          jnp.asarray(partner), jnp.asarray(rng.integers(0, 3, G.NUM_ACTIONS), jnp.float32),
                          jnp.float32(rng.uniform()), jnp.asarray(np.maximum(partner, rng.integers(0, 2, (4, 4))),
-                                                                 jnp.float32))
+                                                                 jnp.float32),
+                         G.allowed_actions("all"))
 
 
 @pytest.fixture(scope="module")
@@ -608,7 +609,7 @@ def test_hold_then_repair_hand_made():
     partner = jnp.zeros((4, 4)).at[0, 1].set(1).at[1, 0].set(1).at[2, 3].set(1).at[3, 2].set(1)  # (0,1),(2,3)
     met = partner.at[0, 2].set(1).at[2, 0].set(1)  # 0 and 2 were grouped lately: matching 1 is "met"
     obs = E.Observation(*(jnp.zeros(1),) * 4, partner=partner, recent=jnp.zeros(G.NUM_ACTIONS).at[0].set(1),
-                        progress=jnp.float32(0), met=met)
+                        progress=jnp.float32(0), met=met, allowed=G.allowed_actions("all"))
     choose = jax.jit(hold_then_repair, static_argnums=1)
     assert int(choose(obs, 2)) == 0  # one clip old: keep
     older = obs._replace(recent=obs.recent.at[0].set(2))
@@ -804,3 +805,58 @@ def test_policy_by_name_names_the_flag_of_a_bad_name(tmp_path):
         policy_by_name("nobody")
     with pytest.raises(ValueError, match="--planners '.*missing.msgpack': not"):
         policy_by_name(str(tmp_path / "missing.msgpack"), flag="--planners")
+
+
+# =========================================================================== action sets
+
+
+def test_allowed_actions_hand_made():
+    """``partnered`` allows the actions with the most pairs of two real members."""
+    allowed = jax.jit(G.allowed_actions, static_argnums=0)
+    ones = lambda *idx: np.isin(np.arange(G.NUM_ACTIONS), idx).astype(np.float32)  # noqa: E731
+    np.testing.assert_array_equal(allowed("all", None), np.ones(G.NUM_ACTIONS))
+    np.testing.assert_array_equal(allowed("matchings", jnp.array([1.0, 1.0, 0.0, 0.0])), ones(0, 1, 2))
+    np.testing.assert_array_equal(allowed("partnered", jnp.ones(4)), ones(0, 1, 2))
+    # Real 0 and 1, fillers 2 and 3: the matching (0,1),(2,3) and the pair (0,1) with two singles.
+    np.testing.assert_array_equal(allowed("partnered", jnp.array([1.0, 1.0, 0.0, 0.0])), ones(0, 3))
+    # Three real: every matching holds one real pair, as do the pairs (0,1), (0,2), (1,2) alone.
+    np.testing.assert_array_equal(allowed("partnered", jnp.array([1.0, 1.0, 1.0, 0.0])), ones(0, 1, 2, 3, 4, 6))
+    with pytest.raises(ValueError, match="action set"):
+        G.allowed_actions("pairs")
+    with pytest.raises(ValueError, match="actions must be one of"):
+        E.EnvConfig(actions="pairs")
+
+
+def test_partnered_planner_never_picks_a_single_in_a_full_unit(scene_setup, planner_setup):
+    """In a scene env with ``actions="partnered"`` each unit's observation allows what
+    :func:`G.allowed_actions` says for its members, and the planner gives every other action
+    probability 0 (sampled and greedy), while the environment still carries out any action."""
+    _, params, _, _ = scene_setup
+    network, planner_params, _ = planner_setup
+    env = E.SceneEnv(dataclasses.replace(SCENE_ENV, actions="partnered"))
+    obs, state = jax.jit(env.reset)(KEY, params)
+    scene = state.scene
+    for u in range(env.units):
+        np.testing.assert_array_equal(obs.allowed[u], G.allowed_actions("partnered", scene.real[scene.units[u]]))
+    full = [u for u in range(env.units) if float(scene.real[scene.units[u]].sum()) == 4]
+    assert full, "the test scene has a unit of four real characters"
+    pi, _ = jax.jit(jax.vmap(lambda o: network.apply(planner_params, o)))(obs)
+    probs = np.asarray(pi.probs)
+    np.testing.assert_array_equal(probs[np.asarray(obs.allowed) == 0], 0.0)
+    assert (probs[full[0], : G.NUM_MATCHINGS] > 0).all()
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, rtol=1e-5)
+    assert np.isfinite(np.asarray(pi.entropy())).all()
+    samples = np.asarray(jax.vmap(lambda k: pi.sample(seed=k))(jax.random.split(KEY, 64)))  # [64, U]
+    assert (np.take_along_axis(np.asarray(obs.allowed), samples.T, axis=1) == 1).all()
+    # The world is the same: a single is still carried out when asked for (random re-grouping).
+    singles = jnp.full(env.action_shape, G.NUM_ACTIONS - 1, jnp.int32)
+    _, stepped, _, _, _ = jax.jit(env.step)(jax.random.PRNGKey(3), state, singles, params)
+    assert (np.asarray(stepped.scene.partner)[np.asarray(scene.units[full[0]])] == -1).all()
+
+
+def test_planner_action_set_of_old_checkpoints():
+    from mcia.planner import planner_action_set
+
+    assert planner_action_set({}) == "all"
+    assert planner_action_set({"matchings_only": True}) == "matchings"
+    assert planner_action_set({"actions": "partnered", "matchings_only": False}) == "partnered"

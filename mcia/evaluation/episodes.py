@@ -65,6 +65,7 @@ class EpisodeMetrics(NamedTuple):
     partner_hip_distance: jax.Array  # [] mean over partnered (pair, frame) samples (m)
     partner_tenure: jax.Array  # [] clips a partnership lasts, mean over real characters
     distinct_partners: jax.Array  # [] partners a real character had, mean
+    partnered_share: jax.Array  # [] real (clip, character) samples danced with a real partner (not a virtual one)
     pfc: jax.Array  # [] EDGE's PFC, mean over real (clip, character) windows
     contact_share: jax.Array  # [] (character, frame) samples deeper than 2 cm into a non-partner
     contact_depth: jax.Array  # [] their mean depth (m)
@@ -100,6 +101,13 @@ def partner_tenure(partner: jax.Array, r_clip: jax.Array) -> tuple[jax.Array, ja
     tenure = jnp.sum(r_clip, axis=0) / (1.0 + changes)
     had = (partner[:, :, None] == jnp.arange(c)[None, None, :]) & (r_clip[:, :, None] > 0)  # [T, C, C]
     return tenure, jnp.sum(jnp.any(had, axis=0), axis=-1).astype(jnp.float32)
+
+
+def partnered_share(partner: jax.Array, r_clip: jax.Array) -> jax.Array:
+    """The share of real (clip, character) samples whose partner is a real character (the rest
+    dance alone beside a virtual partner). partner, real ``[T, C]`` -> ``[]``."""
+    mate_real = jnp.take_along_axis(r_clip, jnp.maximum(partner, 0), axis=1) * (partner >= 0)
+    return jnp.sum(mate_real * r_clip) / jnp.maximum(jnp.sum(r_clip), 1.0)
 
 
 def window_moments(positions: jax.Array, partner: jax.Array, r_clip: jax.Array) -> dict[str, R.Moments]:
@@ -184,6 +192,7 @@ def episode_metrics(positions: jax.Array, partner: jax.Array, real: jax.Array, h
         partner_hip_distance=jnp.sum(d * partnered) / jnp.maximum(jnp.sum(partnered), 1.0),
         partner_tenure=real_mean(tenure),
         distinct_partners=real_mean(distinct),
+        partnered_share=partnered_share(partner, r_clip),
         pfc=jnp.sum(pfc * r_clip) / jnp.maximum(jnp.sum(r_clip), 1.0),
         **_contact_metrics(world, frame_partner, r_frame.T, radii),
         **moments,
@@ -333,6 +342,7 @@ def summarize(metrics: EpisodeMetrics, data_jerk: float, fid_reference: dict | N
         "partner_hip_distance_m": float(m.partner_hip_distance.mean()),
         "partner_tenure_clips": float(m.partner_tenure.mean()),
         "distinct_partners_mean": float(m.distinct_partners.mean()),
+        "partnered_share": float(m.partnered_share.mean()),
         "PFC": float(m.pfc.mean()),
         **fids,
         "seeds": int(k),

@@ -65,7 +65,10 @@ class EnvConfig:
     met_penalty_m: float = SC.MET_PENALTY_M
     pair_distance: float = 1.5  # InteractionEnv: metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
-    matchings_only: bool = False  # only the three perfect matchings (no singles)
+    # what the planner chooses from (groups.ACTION_SETS): "all" 10 re-groupings, the 3 "matchings",
+    # or "partnered" (every real character gets a real partner wherever its unit has one; the
+    # environment itself carries out any action, so random re-grouping stays over all 10)
+    actions: str = "all"
     # what r_div (eq. 15) calls novel: "grouping" (a re-grouping not used in the window, the paper's
     # words read literally) or "partners" (someone gets a partner not met in the window; dancing alone
     # is never novel). The default with div_tenure 2 is the measured choice (docs/DECISIONS.md, "A
@@ -90,10 +93,8 @@ class EnvConfig:
         SC.check_met_penalty_m(self.met_penalty_m, "EnvConfig: met_penalty_m")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
-
-    @property
-    def num_actions(self) -> int:
-        return G.NUM_MATCHINGS if self.matchings_only else G.NUM_ACTIONS
+        if self.actions not in G.ACTION_SETS:
+            raise ValueError(f"EnvConfig: actions must be one of {G.ACTION_SETS}, got {self.actions!r}")
 
 
 @struct.dataclass
@@ -135,6 +136,7 @@ class Observation(NamedTuple):
     recent: jax.Array  # [10] how often each re-grouping was used in the novelty window
     progress: jax.Array  # [] t / episode_clips
     met: jax.Array  # [4, 4] 1 where two characters were grouped together within the novelty window
+    allowed: jax.Array  # [10] 1 for the re-groupings the planner may choose (groups.allowed_actions)
 
     @property
     def characters(self) -> jax.Array:
@@ -170,10 +172,12 @@ def unit_frame(positions: jax.Array) -> rep.CanonicalFrame:
     return rep.CanonicalFrame(yaw, centre)
 
 
-def observe(state: EnvState, episode_clips: int, met: jax.Array | None = None) -> Observation:
+def observe(state: EnvState, episode_clips: int, met: jax.Array | None = None,
+            allowed: jax.Array | None = None) -> Observation:
     """The unit's observation; ``episode_clips`` scales the progress feature. met ``[4, 4]``:
     who was grouped with whom in the novelty window (None: read from ``state.recent``, a lone
-    unit's groupings; a scene passes its characters' memory, :func:`met_matrix`)."""
+    unit's groupings; a scene passes its characters' memory, :func:`met_matrix`); allowed
+    ``[10]``: the actions the planner may choose (None: all)."""
     pos = rep.features_to_positions(state.window)  # [4, W, 22, 3]
     frame = unit_frame(pos[:, -1])
     local = rep.to_canonical(pos, frame)
@@ -193,7 +197,8 @@ def observe(state: EnvState, episode_clips: int, met: jax.Array | None = None) -
     return Observation(local[:, -1, PELVIS, xz], rep.facing_direction(local[:, -1])[:, xz], velocity,
                        jnp.concatenate(poses, axis=-1), partner, recent.astype(jnp.float32),
                        jnp.minimum(state.t, episode_clips).astype(jnp.float32) / episode_clips,
-                       jnp.asarray(met, jnp.float32))
+                       jnp.asarray(met, jnp.float32),
+                       G.allowed_actions("all") if allowed is None else jnp.asarray(allowed, jnp.float32))
 
 
 def recent_mates(recent: jax.Array) -> jax.Array:
@@ -295,10 +300,6 @@ class InteractionEnv:
         return self.config.space
 
     @property
-    def num_actions(self) -> int:
-        return G.NUM_ACTIONS
-
-    @property
     def action_shape(self) -> tuple[int, ...]:
         """Shape of one environment's action (and reward): ``()``, a single agent."""
         return ()
@@ -322,6 +323,7 @@ class InteractionEnv:
             "recent": spaces.Box(0.0, float(self.config.novelty_window), (G.NUM_ACTIONS,), jnp.float32),
             "progress": spaces.Box(0.0, 1.0, (), jnp.float32),
             "met": per(G.NUM_CHARACTERS, 0.0, 1.0),
+            "allowed": spaces.Box(0.0, 1.0, (G.NUM_ACTIONS,), jnp.float32),
         })
 
     @functools.cached_property
@@ -336,14 +338,12 @@ class InteractionEnv:
         window = place_first_clip(key, params, self.config.pair_distance)
         recent = jnp.full((self.config.novelty_window,), -1, jnp.int32).at[0].set(0)
         state = EnvState(window, jnp.int32(0), recent, jnp.int32(0), jnp.float32(0.0))
-        return observe(state, self.config.episode_clips), state
+        return observe(state, self.config.episode_clips, allowed=G.allowed_actions(self.config.actions)), state
 
     def step_env(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
         """The unit's next clip under ``action``. -> (obs, state, reward, done, info)."""
         space = self.config.space
         action = jnp.asarray(action, jnp.int32)
-        if self.config.matchings_only:
-            action = jnp.minimum(action, G.NUM_MATCHINGS - 1)
         history = state.window[:, -space.observed:]
         none = Targets(jnp.zeros((0, space.window, 2)), jnp.zeros((0,)))
         clip = unit_clip(params.net, key, history, jnp.ones(4), action, none, space)
@@ -359,7 +359,8 @@ class InteractionEnv:
         done = t >= self.config.episode_clips
         stepped = EnvState(clip.windows, action, recent, t, state.episode_return + r)
         info = dict(parts, episode_return=stepped.episode_return, transitions=G.transitions(state.action, action))
-        return observe(stepped, self.config.episode_clips), stepped, r, done, info
+        allowed = G.allowed_actions(self.config.actions)
+        return observe(stepped, self.config.episode_clips, allowed=allowed), stepped, r, done, info
 
     def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
         """``step_env``, then the auto-reset when the episode ends. -> (obs, state, reward, done, info)."""
@@ -370,16 +371,18 @@ class InteractionEnv:
         return pick(obs_reset, obs_step), pick(fresh, stepped), r, done, info
 
 
-def scene_observations(scene: SC.Scene, episode_clips: int) -> Observation:
+def scene_observations(scene: SC.Scene, episode_clips: int, action_set: str = "all") -> Observation:
     """Each unit's observation of a running scene, as :func:`observe` builds a unit's (episode
     progress from the scene's clip count; the novelty counts from its characters' memory,
-    :func:`SC.unit_recent`). -> leading axis ``[U]``."""
+    :func:`SC.unit_recent`; the allowed actions of ``action_set`` from which members are real).
+    -> leading axis ``[U]``."""
     actions = SC.unit_actions(scene.partner, scene.units)
     windows = scene.window[scene.units]  # [U, 4, W, 262]
 
     def one(window, action, recent, members):
         met = met_matrix(members, scene.memory[members])
-        return observe(EnvState(window, action, recent, scene.clip, jnp.float32(0.0)), episode_clips, met)
+        allowed = G.allowed_actions(action_set, scene.real[members])
+        return observe(EnvState(window, action, recent, scene.clip, jnp.float32(0.0)), episode_clips, met, allowed)
 
     return jax.vmap(one)(windows, actions, SC.unit_recent(scene), scene.units)
 
@@ -435,7 +438,7 @@ class SceneEnv(InteractionEnv):
         scene = scene._replace(window=window, observed=scene.real,  # fillers stay unplaced (zero)
                                memory=SC.fresh_memory(scene.partner, c.novelty_window))
         scene = scene._replace(units=SC.scene_units(scene, c.met_penalty_m))
-        return scene_observations(scene, c.episode_clips), SceneState(scene, jnp.float32(0.0))
+        return scene_observations(scene, c.episode_clips, c.actions), SceneState(scene, jnp.float32(0.0))
 
     def step_env(self, key: jax.Array, state: SceneState, actions: jax.Array, params: EnvParams):
         """Every unit's next clip under ``actions [U]``. -> (obs ``[U]``-leading, state, reward
@@ -443,8 +446,6 @@ class SceneEnv(InteractionEnv):
         c, space = self.config, self.config.space
         actions = jnp.asarray(actions, jnp.int32)
         chex.assert_shape(actions, self.action_shape)
-        if c.matchings_only:
-            actions = jnp.minimum(actions, G.NUM_MATCHINGS - 1)
         scene = state.scene
         recent = SC.unit_recent(scene)  # [U, K]
         before = self.current_actions(state)
@@ -465,7 +466,7 @@ class SceneEnv(InteractionEnv):
         info = {"r_smooth": jnp.mean(parts["r_smooth"]), "r_div": jnp.mean(parts["r_div"]),
                 "seam_jerk": parts["seam_jerk"], "episode_return": stepped.episode_return,
                 "transitions": G.transitions(before, actions)}
-        return scene_observations(new, c.episode_clips), stepped, r, done, info
+        return scene_observations(new, c.episode_clips, c.actions), stepped, r, done, info
 
 
 def data_seam_sigma2(windows: jax.Array, seam: int) -> float:
@@ -493,8 +494,9 @@ def generate_bank(net: Net, key: jax.Array, size: int, config: SpaceConfig) -> j
 
 def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Array, episodes: int = 32) -> float:
     """``sigma^2`` of r_smooth from the model itself: the median seam energy ``D`` of a clip
-    after a uniformly random re-grouping, over ``episodes`` reset scenes (every unit of them, in
-    a :class:`SceneEnv`).
+    after a uniformly random re-grouping (over all 10, whatever the planner's action set, so that
+    returns under every action set are on one scale), over ``episodes`` reset scenes (every unit
+    of them, in a :class:`SceneEnv`).
 
     Scaled to the model's own re-groupings, a typical re-grouping scores ``exp(-1)``, a smoother
     one more and a rougher one less, which is the comparison the planner has to make. (Scaled to
@@ -506,7 +508,7 @@ def calibrate_smooth_sigma2(env: InteractionEnv, params: EnvParams, key: jax.Arr
     keys = jax.random.split(k_reset, episodes)
     _, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, params)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
-    actions = jax.random.randint(k_act, (episodes,) + env.action_shape, 0, env.config.num_actions)
+    actions = jax.random.randint(k_act, (episodes,) + env.action_shape, 0, G.NUM_ACTIONS)
     _, _, _, _, info = step(keys, state, actions, params)
     return float(jnp.median(info["seam_jerk"]))
 

@@ -17,6 +17,12 @@ Tables (static numpy, usable as constants inside ``jit``):
   action's logit is the sum of its blocks' scores.
 - ``PERMUTED_ACTION [24, 10]``: the action a permutation of the characters maps each action to
   (for equivariance tests and augmentation).
+
+A planner may choose from a subset of the actions (``ACTION_SETS``, :func:`allowed_actions`):
+all 10, the 3 matchings, or ``"partnered"``: the actions that give as many real characters a
+real partner as the unit allows (a full unit's 3 matchings; a unit holding one real pair and
+two fillers, the actions that keep that pair together), so that nobody dances alone beside a
+virtual partner while a real one stands in the unit.
 """
 
 from __future__ import annotations
@@ -108,6 +114,30 @@ def _permuted_actions() -> np.ndarray:
 
 
 PERMUTED_ACTION = _permuted_actions()
+
+
+ACTION_SETS = ("all", "matchings", "partnered")  # what a planner chooses from (allowed_actions)
+
+
+def allowed_actions(action_set: str, real=None):
+    """Which of the 10 actions a planner with ``action_set`` may choose, for a unit whose members
+    are real where ``real [4]`` is 1 (None: all four; fillers 0). -> float ``[10]``, 1 = allowed.
+
+    ``"partnered"``: the actions with the largest number of pairs of two real members. Raises
+    for an unknown set (a static argument: checked while tracing)."""
+    import jax.numpy as jnp
+
+    if action_set not in ACTION_SETS:
+        raise ValueError(f"action set must be one of {ACTION_SETS}, got {action_set!r}")
+    if action_set == "all":
+        return jnp.ones(NUM_ACTIONS, jnp.float32)
+    if action_set == "matchings":
+        return (jnp.arange(NUM_ACTIONS) < NUM_MATCHINGS).astype(jnp.float32)
+    real = jnp.ones(NUM_CHARACTERS) if real is None else jnp.asarray(real, jnp.float32)
+    pairs = BLOCKS[:6]
+    both = real[pairs[:, 0]] * real[pairs[:, 1]]  # [6] pairs of two real members
+    real_pairs = jnp.asarray(BLOCK_MEMBERSHIP[:, :6]) @ both  # [10]
+    return (real_pairs >= jnp.max(real_pairs) - 0.5).astype(jnp.float32)
 
 
 def transitions(previous: np.ndarray, current: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
     network, params, meta = load_planner(path)
     params = jax.tree_util.tree_map(jnp.asarray, params)
     episode_clips = int(meta.get("episode_clips", E.EnvConfig().episode_clips))
-    matchings_only = bool(meta.get("matchings_only", False))
+    action_set = planner_action_set(meta)
 
     window = int(meta.get("novelty_window", E.EnvConfig().novelty_window))
 
@@ -46,12 +46,17 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
         if scene.memory.shape[1] != window:  # static: raised while tracing
             raise ValueError(f"{path}: the planner was trained with a novelty window of {window} clips; the scene "
                              f"remembers {scene.memory.shape[1]} (scenes use groups.NOVELTY_WINDOW)")
-        obs = scene_observations(scene, episode_clips)
+        obs = scene_observations(scene, episode_clips, action_set)
         pi, _ = jax.vmap(lambda o: network.apply(params, o))(obs)
-        actions = pi.mode() if greedy else pi.sample(seed=key)
-        return jnp.minimum(actions, 2) if matchings_only else actions
+        return pi.mode() if greedy else pi.sample(seed=key)
 
     return policy
+
+
+def planner_action_set(meta: dict) -> str:
+    """The action set (``groups.ACTION_SETS``) a planner checkpoint was trained with; checkpoints
+    from before action sets name it by ``matchings_only``."""
+    return str(meta.get("actions", "matchings" if meta.get("matchings_only", False) else "all"))
 
 
 def policy_by_name(planner: str, matchings_only: bool = False, flag: str = "--planner"):

@@ -5,7 +5,8 @@ Each character's observation (in its own frame) is encoded by one shared MLP; ea
 the two members), their relative geometry (distance, facings, where each stands in the other's
 frame: nothing depends on the unit's heading), whether they dance together now and whether they
 were grouped together within the novelty window; a re-grouping's logit is the sum
-of its blocks' scores plus a learned multiple of how often it was used in the novelty window.
+of its blocks' scores plus a learned multiple of how often it was used in the novelty window;
+the re-groupings outside the unit's allowed set (``Observation.allowed``) get probability 0.
 Permuting the characters therefore permutes the action probabilities the same way. The value
 head reads permutation-invariant pooled encodings.
 """
@@ -26,6 +27,7 @@ from mcia.interaction import env as E
 from mcia.interaction.env import Observation
 
 _PAIRS = np.asarray(G.BLOCKS[:6])  # [6, 2]; NumPy: no backend at import (jax.distributed starts first)
+DISALLOWED = -1e9  # the logit of an action outside the unit's allowed set
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +76,7 @@ class Planner(nn.Module):
         blocks = jnp.concatenate([pair_scores, single_scores])  # BLOCKS order
         recent_weight = self.param("recent_weight", nn.initializers.zeros, ())
         logits = jnp.asarray(G.BLOCK_MEMBERSHIP) @ blocks + recent_weight * obs.recent
+        logits = jnp.where(obs.allowed > 0, logits, DISALLOWED)  # finite: 0 * log p stays 0 in the entropy
 
         pooled = jnp.concatenate([context, jnp.max(h, axis=0), jnp.sort(obs.recent)[::-1],
                                   obs.progress[None], jnp.sum(obs.partner)[None] / 4.0])
@@ -88,4 +91,5 @@ def permute_observation(obs: Observation, perm: jax.Array, perm_index: int) -> O
     mapped = jnp.asarray(G.PERMUTED_ACTION)[perm_index]  # old action -> new action
     return obs._replace(pelvis=obs.pelvis[inv], facing=obs.facing[inv], velocity=obs.velocity[inv],
                         poses=obs.poses[inv], partner=obs.partner[inv][:, inv], met=obs.met[inv][:, inv],
-                        recent=jnp.zeros_like(obs.recent).at[mapped].set(obs.recent))
+                        recent=jnp.zeros_like(obs.recent).at[mapped].set(obs.recent),
+                        allowed=jnp.zeros_like(obs.allowed).at[mapped].set(obs.allowed))

@@ -36,7 +36,7 @@ from mcia.interaction import env as E
 from mcia.interaction import groups as G
 from mcia.interaction import scene as SC
 from mcia.interaction import space as S
-from mcia.planner import load_planner, load_policy, network as N, ppo, scene_observations
+from mcia.planner import load_planner, load_policy, network as N, planner_action_set, ppo, scene_observations
 
 H, NEW = 4, 6
 W = H + NEW
@@ -280,7 +280,7 @@ def test_observation_is_invariant_to_a_rigid_motion_of_the_scene(real_states, en
     env, _, _, _ = env_setup
     clips = env.config.episode_clips
     motion = rep.CanonicalFrame(jnp.float32(1.1), jnp.asarray([3.0, 0.0, -2.0], jnp.float32))
-    observe = jax.jit(lambda s: E.observe(s, clips))
+    observe = jax.jit(lambda s: E.observe(s, clips, allowed=G.allowed_actions(env.config.actions)))
     for obs, state in real_states:
         moved = state._replace(window=rep.features_to_world(state.window, motion))
         assert np.abs(np.asarray(moved.window) - np.asarray(state.window)).max() > 1.0  # really moved
@@ -642,9 +642,11 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
     assert_finite((scene2, clips))
     assert clips.actions.shape == (2, 2) and clips.positions.shape == (2, 8, NEW, NUM_JOINTS, 3)
     assert ((np.asarray(clips.actions) >= 0) & (np.asarray(clips.actions) < G.NUM_ACTIONS)).all()
+    # Trained with the default action set: two full units, so only matchings are ever chosen.
+    assert meta["actions"] == "partnered" and (np.asarray(clips.actions) < G.NUM_MATCHINGS).all()
     # The greedy policy is the planner's most likely re-grouping of each unit's observation.
     logits = jax.jit(lambda s: jax.vmap(lambda o: network.apply(params, o)[0].logits)(
-        scene_observations(s, meta["episode_clips"])))(scene)
+        scene_observations(s, meta["episode_clips"], planner_action_set(meta))))(scene)
     np.testing.assert_array_equal(clips.actions[0], np.argmax(np.asarray(logits), axis=1))
     np.testing.assert_array_equal(clips.partner[0], SC.apply_actions(scene.partner, scene.units, clips.actions[0]))
     np.testing.assert_array_equal(SC.unit_recent(scene2)[:, :2], np.asarray(clips.actions)[::-1].T)
@@ -855,8 +857,6 @@ def test_partnered_planner_never_picks_a_single_in_a_full_unit(scene_setup, plan
 
 
 def test_planner_action_set_of_old_checkpoints():
-    from mcia.planner import planner_action_set
-
     assert planner_action_set({}) == "all"
     assert planner_action_set({"matchings_only": True}) == "matchings"
     assert planner_action_set({"actions": "partnered", "matchings_only": False}) == "partnered"

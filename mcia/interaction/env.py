@@ -67,8 +67,10 @@ class EnvConfig:
     bank_size: int = 32  # first-clip windows generated ahead of training
     # what the planner chooses from (groups.ACTION_SETS): "all" 10 re-groupings, the 3 "matchings",
     # or "partnered" (every real character gets a real partner wherever its unit has one; the
-    # environment itself carries out any action, so random re-grouping stays over all 10)
-    actions: str = "all"
+    # environment itself carries out any action, so random re-grouping stays over all 10). The
+    # default is the measured choice (docs/DECISIONS.md, "A planner that keeps real partners"):
+    # with all 10, PPO in the foot-locked world learns to dance alone; the paper's set is "all".
+    actions: str = "partnered"
     # what r_div (eq. 15) calls novel: "grouping" (a re-grouping not used in the window, the paper's
     # words read literally) or "partners" (someone gets a partner not met in the window; dancing alone
     # is never novel). The default with div_tenure 2 is the measured choice (docs/DECISIONS.md, "A

@@ -101,7 +101,9 @@ def hold_then_repair(obs: E.Observation, hold: int) -> jax.Array:
     return jnp.where(obs.recent[keep] >= hold, jnp.argmin(met), keep).astype(jnp.int32)
 
 
-def write_curve(rows: list[dict], out: Path) -> None:
+def write_curve(rows: list[dict], out: Path, actions: str = "all") -> None:
+    """``learning_curve.csv`` and ``.png`` of ``rows``; ``actions``: the planner's action set (its
+    entropy's ceiling in a full unit is ln of the number of actions it allows there)."""
     if not rows:
         return
     with open(out / "learning_curve.csv", "w", newline="") as f:
@@ -122,9 +124,12 @@ def write_curve(rows: list[dict], out: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend()
     # The policy's entropy beside the two fixed policies': uniform random re-grouping (ln 10) and
-    # keeping partners (0).
+    # keeping partners (0); and the ceiling of its action set, where that is smaller.
     ax_h.plot(x, [r["entropy"] for r in rows], label="learned (sampled)")
     ax_h.axhline(math.log(G.NUM_ACTIONS), color="grey", ls="--", label=f"random (ln {G.NUM_ACTIONS})")
+    allowed = int(np.asarray(G.allowed_actions(actions)).sum())
+    if allowed < G.NUM_ACTIONS:
+        ax_h.axhline(math.log(allowed), color="grey", ls="-.", label=f"uniform over {actions!r} (ln {allowed})")
     ax_h.axhline(0.0, color="grey", ls=":", label="keep partners")
     ax_h.set_xlabel("environment steps")
     ax_h.set_ylabel("policy entropy (nats)")
@@ -175,7 +180,7 @@ def checkpoint_step(runner, rows: list[dict], config: MainConfig, out: Path) -> 
     host_runner = sharding.to_host(runner)
     if sharding.is_main_process():  # one writer: --out is shared by all hosts
         checkpoint.save(out / "checkpoint.msgpack", host_runner, {"config": dataclasses.asdict(config), "rows": rows})
-        write_curve(rows, out)
+        write_curve(rows, out, config.env.actions)
 
 
 def train_chunks(trainer, runner, rows: list[dict], config: MainConfig, out: Path, env_shape: tuple[int, ...] = ()):

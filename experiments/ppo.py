@@ -10,7 +10,9 @@ the environment (``--scene-characters``, ``--episode-clips``, ``--spacing``, ...
 ``--tau``, ``--guidance-scale``, ``--seam-blend``, ``--order``, ...) is a flag; ``--help`` lists them.
 The reward per unit is r_smooth + r_div, the novelty earned only by leaving a partnership that
 lasted (``--novelty partners --div-tenure 2``, the defaults; ``--novelty grouping --div-tenure 1``
-is the paper's eq. 15 as written, ``mcia.interaction.env.PAPER_REWARD``).
+is the paper's eq. 15 as written, ``mcia.interaction.env.PAPER_REWARD``). The planner chooses from
+``--actions`` (``partnered``, the default: in a unit of four real dancers the three matchings, so
+nobody dances beside a virtual partner while a real one is there; ``all``: the paper's ten).
 
 Built-in defaults: the shipped two-character model, no files needed. Shows progress, writes a
 checkpoint after every chunk of updates (run the same command again to resume), the planner

@@ -40,7 +40,8 @@ KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this af
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "2", "--ddim-steps", "1", "--bank-size", "2", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16", "--layers", "1", "--observed", "4", "--new", "6", "--seam-blend", "6",
-              "--order", "parallel", "--no-anneal-lr"]  # no schedule: --num-updates does not change the program
+              "--order", "parallel", "--no-anneal-lr",  # no schedule: --num-updates does not change the program
+              "--actions", "all"]  # every planner parameter matters (see test_sharding's PPO check)
 TIMING_KEYS = {"eval_seconds", "train_seconds", "compile_seconds", "seconds_per_update", "total_seconds"}
 # Launcher variables of the machine running the tests must not leak into the children.
 FOREIGN_VARS = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "NUM_PROCESSES",

@@ -240,7 +240,11 @@ def _forced_checks() -> dict:
     out: dict = {"devices": int(mesh.devices.size), "mesh2": int(sharding.make_mesh(2).devices.size)}
 
     # (a) PPO: init and a chunk of two updates over 4 environments.
-    env = E.InteractionEnv(E.EnvConfig(space=cfg, episode_clips=2, novelty_window=3, pair_distance=2.0))
+    # All ten actions: under "partnered" a full unit's allowed actions all hold two pair blocks, so the
+    # pair score's bias shifts every allowed logit alike, its gradient is rounding noise, and Adam
+    # turns that noise into steps that differ with the reduction order (a parameter with no effect).
+    env = E.InteractionEnv(E.EnvConfig(space=cfg, episode_clips=2, novelty_window=3, pair_distance=2.0,
+                                       actions="all"))
     bank = E.generate_bank(net, jax.random.PRNGKey(3), 2, cfg)
     params = E.EnvParams(net=net, bank=bank, smooth_sigma2=jnp.float32(1e8))
     config = ppo.PPOConfig(num_envs=4, rollout_steps=2, num_updates=2, update_epochs=1, num_minibatches=2, hidden=16,

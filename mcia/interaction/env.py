@@ -302,6 +302,11 @@ class InteractionEnv:
         return self.config.space
 
     @property
+    def allowed(self) -> jax.Array:
+        """``[10]`` the actions a lone (all-real) unit's planner may choose (``config.actions``)."""
+        return G.allowed_actions(self.config.actions)
+
+    @property
     def action_shape(self) -> tuple[int, ...]:
         """Shape of one environment's action (and reward): ``()``, a single agent."""
         return ()
@@ -340,7 +345,7 @@ class InteractionEnv:
         window = place_first_clip(key, params, self.config.pair_distance)
         recent = jnp.full((self.config.novelty_window,), -1, jnp.int32).at[0].set(0)
         state = EnvState(window, jnp.int32(0), recent, jnp.int32(0), jnp.float32(0.0))
-        return observe(state, self.config.episode_clips, allowed=G.allowed_actions(self.config.actions)), state
+        return observe(state, self.config.episode_clips, allowed=self.allowed), state
 
     def step_env(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
         """The unit's next clip under ``action``. -> (obs, state, reward, done, info)."""
@@ -361,8 +366,7 @@ class InteractionEnv:
         done = t >= self.config.episode_clips
         stepped = EnvState(clip.windows, action, recent, t, state.episode_return + r)
         info = dict(parts, episode_return=stepped.episode_return, transitions=G.transitions(state.action, action))
-        allowed = G.allowed_actions(self.config.actions)
-        return observe(stepped, self.config.episode_clips, allowed=allowed), stepped, r, done, info
+        return observe(stepped, self.config.episode_clips, allowed=self.allowed), stepped, r, done, info
 
     def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
         """``step_env``, then the auto-reset when the episode ends. -> (obs, state, reward, done, info)."""

@@ -76,6 +76,7 @@ BLOCKS = np.array(
     list(itertools.combinations(range(4), 2)) + [(c, VIRTUAL) for c in range(4)], np.int32
 )
 NUM_BLOCKS = len(BLOCKS)
+PAIR_BLOCKS = BLOCKS[:6]  # [6, 2] the blocks of two (the rest are singles)
 
 
 def _membership() -> np.ndarray:
@@ -134,9 +135,8 @@ def allowed_actions(action_set: str, real=None):
     if action_set == "matchings":
         return (jnp.arange(NUM_ACTIONS) < NUM_MATCHINGS).astype(jnp.float32)
     real = jnp.ones(NUM_CHARACTERS) if real is None else jnp.asarray(real, jnp.float32)
-    pairs = BLOCKS[:6]
-    both = real[pairs[:, 0]] * real[pairs[:, 1]]  # [6] pairs of two real members
-    real_pairs = jnp.asarray(BLOCK_MEMBERSHIP[:, :6]) @ both  # [10]
+    both = real[PAIR_BLOCKS[:, 0]] * real[PAIR_BLOCKS[:, 1]]  # [6] pairs of two real members
+    real_pairs = jnp.asarray(BLOCK_MEMBERSHIP[:, : len(PAIR_BLOCKS)]) @ both  # [10]
     return (real_pairs >= jnp.max(real_pairs) - 0.5).astype(jnp.float32)
 
 

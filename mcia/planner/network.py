@@ -26,7 +26,7 @@ from mcia.interaction import groups as G
 from mcia.interaction import env as E
 from mcia.interaction.env import Observation
 
-_PAIRS = np.asarray(G.BLOCKS[:6])  # [6, 2]; NumPy: no backend at import (jax.distributed starts first)
+_PAIRS = np.asarray(G.PAIR_BLOCKS)  # [6, 2]; NumPy: no backend at import (jax.distributed starts first)
 DISALLOWED = -1e9  # the logit of an action outside the unit's allowed set
 
 

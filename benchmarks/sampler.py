@@ -170,7 +170,7 @@ def sampler_point(model, batch: int, config: BenchConfig, repeats: int, keep_com
         if times[-1] > 5.0:  # a long run is its own average; repeating it only costs minutes
             break
     seconds = min(times)
-    calls = 2 if config.cfg_scale != 1.0 else 1
+    calls = 2 if config.sampler.cfg_scale != 1.0 else 1
     flops = flops_per_forward(model.config, config.frames) * config.sampler.num_steps * batch * calls
     point = {
         "batch": batch,

@@ -15,6 +15,7 @@ Every child runs under a timeout and is killed when the test ends, whatever happ
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import os
 import re
@@ -185,7 +186,20 @@ def test_peer_timeout_setting_is_checked_before_starting():
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def background(tmp_path_factory):
+    """The two scenarios that mostly wait (the late join sleeps GLOO_JOIN_S + 8 s, the Ctrl-C
+    loop idles between tiny all-reduces), started in threads before the workers of ``runs`` so that
+    their waiting overlaps the workers' compiling instead of adding to the file's time.
+    -> {name: future of the scenario's outcome}; a scenario's failure is raised by its test."""
+    tmp = tmp_path_factory.mktemp("background")
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=2)
+    futures = {"late": pool.submit(_late_scenario, tmp), "interrupted": pool.submit(_interrupted_scenario, tmp)}
+    yield futures
+    pool.shutdown(wait=True)  # every scenario ends within its own timeouts (its children are killed at its end)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, background):
     tmp = tmp_path_factory.mktemp("multihost")
     model = _tiny_model(tmp / "tiny.msgpack")
     t0, c0 = time.monotonic(), _cpu_s()
@@ -282,14 +296,10 @@ def test_killed_process_ends_the_run(runs):
     assert not (out / "result.json").exists(), "a run that lost a process reported a result"
 
 
-def test_interrupted_process_ends_the_run(tmp_path):
-    """Ctrl-C (SIGINT) in one process: it stops at the exit barrier while the other waits in a
-    collective for it, a deadlock until the shutdown timeout (MCIA_PEER_TIMEOUT) ends both.
-    A small collective loop (``_loop``), not the whole job: the mechanism is the distributed start's.
-    The loop restores Python's SIGINT handler: a suite started in the background by a
-    non-interactive shell passes an ignored SIGINT down to every child (Ctrl-C cannot reach such
-    a process at all), which made this test fail there with both loops running to the end."""
-    port, logs = _free_port(), [tmp_path / f"loop_{pid}.log" for pid in range(2)]
+def _interrupted_scenario(tmp: Path) -> tuple[list[int], float, list[str]]:
+    """Two collective loops; SIGINT to process 1 once it is ready. -> (exit codes, seconds from the
+    signal until both stopped, the logs' texts)."""
+    port, logs = _free_port(), [tmp / f"loop_{pid}.log" for pid in range(2)]
     with _children() as procs:
         for pid in range(2):
             _spawn(procs, [sys.executable, str(HERE), "loop"], _env(1, port, pid), logs[pid])
@@ -302,28 +312,48 @@ def test_interrupted_process_ends_the_run(tmp_path):
         t_stop = time.monotonic()
         codes = _wait(procs, KILL_BOUND_S, logs)
         took = time.monotonic() - t_stop
+    return codes, took, [log.read_text() for log in logs]
+
+
+def test_interrupted_process_ends_the_run(background):
+    """Ctrl-C (SIGINT) in one process: it stops at the exit barrier while the other waits in a
+    collective for it, a deadlock until the shutdown timeout (MCIA_PEER_TIMEOUT) ends both.
+    A small collective loop (``_loop``), not the whole job: the mechanism is the distributed start's.
+    The loop restores Python's SIGINT handler: a suite started in the background by a
+    non-interactive shell passes an ignored SIGINT down to every child (Ctrl-C cannot reach such
+    a process at all), which made this test fail there with both loops running to the end.
+    Runs in the background while the workers of ``runs`` compile (:func:`background`)."""
+    codes, took, (log0, log1) = background["interrupted"].result()
     print(f"\nboth processes stopped {took:.1f} s after SIGINT to process 1 (exit {codes})")
     assert all(code != 0 for code in codes), codes
-    assert "KeyboardInterrupt" in logs[1].read_text()
-    assert "done" not in logs[0].read_text(), "process 0 finished its loop without its peer"
+    assert "KeyboardInterrupt" in log1
+    assert "done" not in log0, "process 0 finished its loop without its peer"
 
 
 GLOO_JOIN_S = 30  # gloo waits this long (hard-coded) for the others when it makes a communicator
 
 
-def test_late_first_collective_joins(tmp_path):
-    """Process 1 reaches its first collective GLOO_JOIN_S + 8 s after process 0 (a slow compile:
-    one process reads the compilation cache, the other compiles). ``make_mesh`` connects the
-    collectives while both are at the same line, so the late one still joins (without it,
-    process 0 dies with "Gloo context initialization failed")."""
-    port, logs = _free_port(), [tmp_path / f"late_{pid}.log" for pid in range(2)]
+def _late_scenario(tmp: Path) -> tuple[list[int], list[str], str]:
+    """Process 1 reaches its first collective GLOO_JOIN_S + 8 s after process 0. -> (exit codes,
+    the logs' texts, their story for a failure message)."""
+    port, logs = _free_port(), [tmp / f"late_{pid}.log" for pid in range(2)]
     with _children() as procs:
         for pid in range(2):
             _spawn(procs, [sys.executable, str(HERE), "late"], _env(1, port, pid), logs[pid])
         codes = _wait(procs, RUN_TIMEOUT_S, logs)
-    assert codes == [0, 0], _story(logs)
-    for pid, log in enumerate(logs):
-        assert "joined [2.0, 2.0]" in log.read_text(), _story(logs)
+    return codes, [log.read_text() for log in logs], _story(logs)
+
+
+def test_late_first_collective_joins(background):
+    """Process 1 reaches its first collective GLOO_JOIN_S + 8 s after process 0 (a slow compile:
+    one process reads the compilation cache, the other compiles). ``make_mesh`` connects the
+    collectives while both are at the same line, so the late one still joins (without it,
+    process 0 dies with "Gloo context initialization failed"). Runs in the background while the
+    workers of ``runs`` compile (:func:`background`)."""
+    codes, texts, story = background["late"].result()
+    assert codes == [0, 0], story
+    for text in texts:
+        assert "joined [2.0, 2.0]" in text, story
 
 
 # =========================================================================== the worker

@@ -34,9 +34,10 @@ HERE = Path(__file__).resolve()
 ROOT = HERE.parents[1]
 RTOL, ATOL = 1e-5, 1e-6
 PEER_TIMEOUT_S = 10  # MCIA_PEER_TIMEOUT of the children: a silent peer is dead after this
-# A worker run (import, distributed start, compiles, two updates, scene, evaluation: ~40 CPU s a
-# process); generous, because the cores are shared (CI, other jobs).
-RUN_TIMEOUT_S = 400
+# A worker run (import, distributed start, compiles, two updates, scene, evaluation): ~40 CPU s a
+# process on a Sapphire Rapids core, ~150 on an AVX2 EPYC core (the three workers took 327 s in a
+# full suite there); generous, because the cores are shared (CI, other jobs).
+RUN_TIMEOUT_S = 900
 KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this after a process is killed
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "2", "--ddim-steps", "1", "--bank-size", "2", "--episode-clips", "2",

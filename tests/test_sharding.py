@@ -125,7 +125,8 @@ def forced():
     """The subprocess's measurements (see ``_forced_checks``)."""
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={FORCED}", JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = os.pathsep.join([str(HERE.parents[1]), str(HERE.parent), env.get("PYTHONPATH", "")])
-    proc = subprocess.run([sys.executable, str(HERE)], env=env, capture_output=True, text=True, timeout=300)
+    # 182 s in a full suite on an AVX2 EPYC: the timeout only bounds a hang.
+    proc = subprocess.run([sys.executable, str(HERE)], env=env, capture_output=True, text=True, timeout=900)
     if proc.returncode:
         pytest.fail(f"forced-device subprocess failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])

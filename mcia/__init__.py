@@ -15,8 +15,8 @@ __version__ = "0.1.0"
 # AVX2 (no AVX-512; the machines before it ran the same programs) one of those fusions segfaults
 # inside YNNPACK's transpose (``slinky::fuse_contiguous_dims``) when the Jacobi order's guidance
 # is vmapped over 4 or more units. Leaving the reductions to XLA's own code avoids it; dots
-# and element-wise fusions keep their default. XLA reads XLA_FLAGS once, when the first computation starts the
-# backend, so the flag is added here, before anything of mcia runs. A user's own
+# and element-wise fusions keep their default. XLA reads XLA_FLAGS once, when the first
+# computation starts the backend, so the flag is added here, before anything of mcia runs. A user's own
 # ``--xla_cpu_experimental_ynn_fusion_type`` is left as given; other jaxlib versions (where the
 # flag may not exist, and an unknown flag stops XLA) are left alone. docs/DECISIONS.md.
 YNN_WORKAROUND_FLAG = "--xla_cpu_experimental_ynn_fusion_type=-reduce"
@@ -38,5 +38,6 @@ def xla_flags_with_workaround(flags: str, jaxlib_version: str) -> str:
 
 
 _flags = _os.environ.get("XLA_FLAGS", "")
-if xla_flags_with_workaround(_flags, _jaxlib_version()) != _flags:
-    _os.environ["XLA_FLAGS"] = xla_flags_with_workaround(_flags, _jaxlib_version())
+_with_workaround = xla_flags_with_workaround(_flags, _jaxlib_version())
+if _with_workaround != _flags:  # no empty XLA_FLAGS where there was none
+    _os.environ["XLA_FLAGS"] = _with_workaround

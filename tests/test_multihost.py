@@ -64,7 +64,6 @@ def _env(devices: int, port: int | None = None, process_id: int | None = None, c
     if cache is not None:  # the killed run reuses the two-process run's programs (process 0 writes the cache)
         env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-               JAX_DISABLE_MOST_OPTIMIZATIONS="1",  # compile bound, both sides alike (see test_sharding)
                MCIA_PEER_TIMEOUT=str(PEER_TIMEOUT_S), PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(HERE.parent), env.get("PYTHONPATH", "")])
     if port is not None:

@@ -52,17 +52,6 @@ KEY = jax.random.PRNGKey(0)
 variants = pytest.mark.parametrize("variant", [lambda f: f, jax.jit], ids=["eager", "jit"])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _cheap_compilation():
-    """These tests are compile bound (every program runs a handful of times at most): XLA's
-    cheaper optimisation level halves compile time. Every comparison below is between
-    programs compiled under the same setting; restored for the other modules."""
-    previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
-
-
 def assert_finite(tree):
     for leaf in jax.tree_util.tree_leaves(tree):
         assert np.all(np.isfinite(np.asarray(leaf))), "NaN or inf in an output"

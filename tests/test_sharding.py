@@ -226,7 +226,6 @@ def _forced_checks() -> dict:
     from mcia.interaction import space as S
     from mcia.planner import ppo
 
-    jax.config.update("jax_disable_most_optimizations", True)  # compile bound: see test_planner
     h, new = 4, 6
     cfg = S.SpaceConfig(observed=h, new=new, sampler=SamplerConfig(num_steps=2))
     tiny = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)

@@ -520,9 +520,12 @@ def test_env_vmapped_step_equals_unbatched(env_setup):
     vstep = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     batched = vstep(step_keys, batch, actions, params)
     assert_finite(batched)
+    # 1e-3 (a millimetre on positions): the random tiny model amplifies the rounding of the
+    # batched matmuls (with XLA's optimisation passes off, a Sapphire Rapids Xeon gave 2.7e-4 m on
+    # one hip); a vmap that mixed up the scenes would be off by the distance between them, metres.
     for i in range(3):
         single = step(step_keys[i], states[i], actions[i], params)
-        jax.tree_util.tree_map(lambda b, s: np.testing.assert_allclose(b[i], s, rtol=1e-4, atol=1e-4), batched, single)
+        jax.tree_util.tree_map(lambda b, s: np.testing.assert_allclose(b[i], s, rtol=1e-3, atol=1e-3), batched, single)
 
 
 def test_env_rewards_and_auto_reset(env_setup):

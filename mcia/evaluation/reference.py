@@ -125,7 +125,11 @@ def check_reference(stored: dict, recomputed: dict, rtol: float = 1e-3, where: s
     for key in ("bone_radii", *SCALARS, *(f"{k}_{s}" for k in R.FEATURE_SETS for s in ("mean", "cov"))):
         a, b = np.asarray(stored[key], np.float64), np.asarray(recomputed[key], np.float64)
         scale = max(float(np.abs(b).max()), 1e-12)
-        if a.shape != b.shape or float(np.abs(a - b).max()) > rtol * scale:
+        # A floor FID is a small difference of large traces (tr A + tr B - 2 tr sqrt(AB) of two
+        # halves of one set), so the float32 features' rounding on another CPU moves it by a few
+        # 1e-3 of itself (measured: floor_FID_k 0.0057 of 1.67) while the Gaussians agree to 1e-3.
+        tol = 10 * rtol if key.startswith("floor_FID_") else rtol
+        if a.shape != b.shape or float(np.abs(a - b).max()) > tol * scale:
             raise ValueError(f"{where}: {key} differs between the shipped file and the data "
                              f"(max |diff| {float(np.abs(a - b).max()) if a.shape == b.shape else a.shape} vs scale "
                              f"{scale:.3g}); recompute with python -m experiments.reference_stats")

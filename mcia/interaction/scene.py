@@ -58,10 +58,11 @@ NO_MEMORY = -2  # a memory entry from before the character's first clip
 # Re-form the units before every clip: the most partners met of 0, 1, 2, 4 (docs/DECISIONS.md "Planning units").
 REFORM_EVERY = 1
 # When re-forming, dancers who met in their memory count as this many metres farther apart
-# (form_units). 0: distance alone, the paper's strategy; a swap's new couples, both at their unit's
-# centre, then re-form the same unit for ever. 3 m mixes the crowd at a measured cost in partner
-# distance and FID_i (docs/DECISIONS.md, "Units that mix").
-MET_PENALTY_M = 0.0
+# (form_units). 0: distance alone, the paper's strategy, under which a swap's new couples, both at
+# their unit's centre, re-form the same unit for ever (every dancer meets the same three others).
+# 3 m mixes the crowd; with a planner trained in that world the TS claim and the 64-character
+# partner count hold, at a measured cost in contact and FID_i (docs/DECISIONS.md, "Units that mix").
+MET_PENALTY_M = 3.0
 
 
 def check_met_penalty_m(value: float, name: str) -> None:

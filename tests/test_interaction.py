@@ -521,7 +521,7 @@ def test_env_vmapped_step_equals_unbatched(env_setup):
     batched = vstep(step_keys, batch, actions, params)
     assert_finite(batched)
     # 1e-3 (a millimetre on positions): the random tiny model amplifies the rounding of the
-    # batched matmuls (with XLA's optimisation passes off, a Sapphire Rapids Xeon gave 2.7e-4 m on
+    # batched matmuls (with XLA's optimisation passes off, an Ice Lake Xeon gave 2.7e-4 m on
     # one hip); a vmap that mixed up the scenes would be off by the distance between them, metres.
     for i in range(3):
         single = step(step_keys[i], states[i], actions[i], params)

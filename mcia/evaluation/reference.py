@@ -24,9 +24,13 @@ from mcia.evaluation import realism as R
 
 FILE_NAME = "reference.npz"
 FORMAT = 1
+FLOOR_KEYS = tuple(f"floor_FID_{k[0]}" for k in R.FEATURE_SETS)  # the FID floors (split_half_fid)
 SCALARS = ("data_mean_jerk", "body_scale", "data_pfc", "data_foot_skating", "data_partner_contact_share",
-           "data_partner_contact_mean_m", "data_partner_hip_distance_m",
-           *(f"floor_FID_{k[0]}" for k in R.FEATURE_SETS))
+           "data_partner_contact_mean_m", "data_partner_hip_distance_m", *FLOOR_KEYS)
+# A floor FID is a small difference of large traces (tr A + tr B - 2 tr sqrt(AB) of two halves of
+# one set), so the float32 features' rounding on another CPU moves it by a few 1e-3 of itself
+# (measured: floor_FID_k 0.0057 of 1.67) while the Gaussians agree to 1e-3: checked this much looser.
+FLOOR_RTOL_FACTOR = 10
 
 
 def reference_path(model_path: str | Path) -> Path:
@@ -125,10 +129,7 @@ def check_reference(stored: dict, recomputed: dict, rtol: float = 1e-3, where: s
     for key in ("bone_radii", *SCALARS, *(f"{k}_{s}" for k in R.FEATURE_SETS for s in ("mean", "cov"))):
         a, b = np.asarray(stored[key], np.float64), np.asarray(recomputed[key], np.float64)
         scale = max(float(np.abs(b).max()), 1e-12)
-        # A floor FID is a small difference of large traces (tr A + tr B - 2 tr sqrt(AB) of two
-        # halves of one set), so the float32 features' rounding on another CPU moves it by a few
-        # 1e-3 of itself (measured: floor_FID_k 0.0057 of 1.67) while the Gaussians agree to 1e-3.
-        tol = 10 * rtol if key.startswith("floor_FID_") else rtol
+        tol = FLOOR_RTOL_FACTOR * rtol if key in FLOOR_KEYS else rtol
         if a.shape != b.shape or float(np.abs(a - b).max()) > tol * scale:
             raise ValueError(f"{where}: {key} differs between the shipped file and the data "
                              f"(max |diff| {float(np.abs(a - b).max()) if a.shape == b.shape else a.shape} vs scale "
@@ -184,5 +185,6 @@ def write_reference(model_path: str | Path, model, frames: int, data_dir: str = 
                           compute_reference(windows, valid, frames=frames, source=f"held-out windows of {source}"))
 
 
-__all__ = ["FILE_NAME", "held_out_windows", "reference_for", "write_reference", "SCALARS", "check_reference", "complete_windows", "compute_reference", "feature_stats",
-           "load_reference", "reference_path", "save_reference"]
+__all__ = ["FILE_NAME", "FLOOR_KEYS", "FLOOR_RTOL_FACTOR", "SCALARS", "check_reference", "complete_windows",
+           "compute_reference", "feature_stats", "held_out_windows", "load_reference", "reference_for",
+           "reference_path", "save_reference", "write_reference"]

@@ -79,6 +79,9 @@ class EvaluateConfig:
     seed: int = 0  # PRNG seed of the episodes (the same keys for every method)
     devices: int = sharding.devices_field()  # devices the seeds are split over (0 = all available)
     versus_paper: bool = False  # also run in space.PAPER_SPACE and compare every quality statistic, paired
+    # the model of the paper configuration's run (--versus-paper); "" = --model. A distilled student
+    # (--model, at the steps it was distilled for) is compared with its teacher (here) at 20 steps.
+    paper_model: str = ""
 
     def __post_init__(self):
         unknown = sorted(set(self.methods) - set(METHODS))
@@ -182,9 +185,11 @@ def versus_paper_entries(method: str, n: int, ours, paper, fid_reference: dict) 
     return out
 
 
-def versus_paper_markdown(entries: list[dict], space: SpaceConfig) -> list[str]:
+def versus_paper_markdown(entries: list[dict], space: SpaceConfig, model: str, paper_model: str) -> list[str]:
+    models = f" (model `{Path(model).name}` against `{Path(paper_model).name}`)" if paper_model else ""
     lines = ["", f"## This space ({space.order} order, {space.layout} layout, {space.sampler.num_steps} DDIM steps) "
-             f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.sampler.num_steps} steps)",
+             f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.sampler.num_steps} steps)"
+             f"{models}",
              "", "Difference = this space − the paper's, on the same seeds (lower is better for every statistic).", "",
              "| method | N | statistic | difference | 95 % interval | verdict |", "|---|---|---|---|---|---|"]
     for e in entries:
@@ -230,7 +235,9 @@ def main(argv: list[str] | None = None) -> dict:
     sharding.maybe_initialize_distributed()  # before anything else touches the devices
     t_start = time.time()
     model = pretrained.load_model(config.model)
+    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model)
     net = model.net()
+    paper_net = pretrained.load_model(config.paper_model).net() if config.paper_model else net
     ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)
     data_jerk = float(ref["data_mean_jerk"])
     fid_reference = REF.feature_stats(ref)
@@ -266,7 +273,7 @@ def main(argv: list[str] | None = None) -> dict:
                 viz.transition_keyframes(episodes, method, out / f"transition_keyframes_{SLUGS[method]}.png")
             del episodes
             if config.versus_paper:
-                paper, _, compile_s, run_s = run_method(net, method, n, config.clips, PAPER_SPACE, config.spacing,
+                paper, _, compile_s, run_s = run_method(paper_net, method, n, config.clips, PAPER_SPACE, config.spacing,
                                                         policy, keys, mesh, False, radii=ref["bone_radii"],
                                                         met_penalty_m=config.met_penalty_m)
                 rows.append({"method": method, "characters": n, "space": "paper",
@@ -300,7 +307,7 @@ def main(argv: list[str] | None = None) -> dict:
     notes += ["", f"Hip-distance density modes (the paper: two for Ours, partners and others): {modes_line}."]
     body = table_markdown(rows, claims)
     if versus:
-        body += versus_paper_markdown(versus, config.space)
+        body += versus_paper_markdown(versus, config.space, config.model, config.paper_model)
     text = "\n".join(["# Table 1: scene methods", ""] + body + [""] + notes) + "\n"
     (out / "table1.md").write_text(text)
     reference_summary = {k: float(ref[k]) for k in REF.SCALARS}

@@ -46,14 +46,15 @@ SEAM_COLUMNS = (("seam_jump_m", "pelvis seam jump (m)", 3), ("seam_jerk_peak", "
                 ("fid_k", "FID_k", 1), ("fid_g", "FID_g", 1))
 
 
-def seam_curve_table(path: Path, run: Path) -> str:
+def seam_curve_table(path: Path, run: Path, steps: int | None = None) -> str:
     """A markdown table of the seam-curve rows (``experiments.seam_curve``) of the models that lie
-    in ``run`` (its checkpoints), at the sampler's default DDIM steps, with the data's values."""
+    in ``run`` (its checkpoints), at ``steps`` DDIM steps (default: the sampler's; a distilled
+    student's own count), with the data's values."""
     from experiments.seam_curve import LEGACY_DECODE
 
     if not path.is_file():
         raise FileNotFoundError(f"--seam-curve {path}: no such file (experiments.seam_curve writes it)")
-    steps = SamplerConfig().num_steps
+    steps = SamplerConfig().num_steps if steps is None else steps
     rows = [r for r in json.loads(path.read_text())["rows"]
             if Path(r["model"]).resolve().parent == run.resolve() and r["ddim_steps"] == steps and r["step"] is not None]
     if not rows:
@@ -93,8 +94,9 @@ def training_command(train_config: dict) -> str:
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(ShipConfig, argv, description=__doc__)
     run = Path(config.run)
-    seams = seam_curve_table(Path(config.seam_curve), run) if config.seam_curve else ""  # before anything is written
     model = pretrained.load_model(run / "model.msgpack")
+    # before anything is written; a student's curve is at the step count it was distilled for
+    seams = seam_curve_table(Path(config.seam_curve), run, pretrained.distilled_steps(model)) if config.seam_curve else ""
     meta = model.meta
     tc = meta["train_config"]
     with open(run / "log.csv", newline="") as f:
@@ -111,6 +113,16 @@ def main(argv: list[str] | None = None) -> dict:
         base_cmd = base.get("training_command") or training_command(base.get("train_config", {}))
         base_lines = (f"\nstarting from the model (`{tc['init_from']}`, {base.get('steps', base.get('step'))} steps) "
                       f"trained with\n\n    {base_cmd}\n\n{base.get('base_model', '')}").rstrip() + "\n"
+    distill_line = ""
+    if tc.get("distill_from"):  # a distilled student: record its teacher and the grid it was distilled for
+        teacher = pretrained.load_model(tc["distill_from"]).meta
+        teacher_cmd = teacher.get("training_command") or training_command(teacher.get("train_config", {}))
+        base_lines += (f"\ndistilled (`mcia/diffusion/distill.py`) from the teacher `{tc['distill_from']}` "
+                       f"({teacher.get('steps', teacher.get('step'))} steps), trained with\n\n    {teacher_cmd}\n\n"
+                       f"{teacher.get('base_model', '')}").rstrip() + "\n"
+        distill_line = (f"- sampler distillation: sampled at {tc['distill_steps']} DDIM steps (`--ddim-steps "
+                        f"{tc['distill_steps']}`), each trained to take the teacher's {tc['distill_substeps']} "
+                        "DDIM steps with inpainting\n")
     seam = SpaceConfig().observed
     sigma2 = data_seam_sigma2(dataset.train, seam)
     record = {
@@ -158,7 +170,7 @@ Trained with
 - data seam jerk energy (sigma^2 of the planner's r_smooth): {sigma2:.2f}
 - observed-prefix conditioning: {record['prefix_prob']} of the samples had their first
   {tc.get('prefix_frames', 10)} frames clean in the input (what inpainting with clean observed frames needs)
-
+{distill_line}
 Validation loss (EMA parameters) over training:
 
 | step | validation loss | validation MSE |

@@ -38,6 +38,10 @@ def test_seam_curve_table_takes_the_runs_rows_at_the_default_steps(tmp_path):
     assert "0.015" in body[0] and "0.114" in body[2] and "0.777" not in table
     with pytest.raises(ValueError, match="no rows of models in"):
         seam_curve_table(path, tmp_path / "elsewhere")
+    student = seam_curve_table(path, run, steps=8)  # a student distilled for 8 steps: its rows only
+    assert [line.split(" | ")[:3] for line in student.splitlines() if line.startswith("| velocities")] == [
+        ["| velocities", "both", "2500"]]
+    assert "8 DDIM steps" in student
     with pytest.raises(FileNotFoundError, match="no such file"):
         seam_curve_table(tmp_path / "missing.json", run)
 

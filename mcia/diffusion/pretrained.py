@@ -163,6 +163,24 @@ def load_model(path: str | Path) -> TwoCharacterModel:
         raise ValueError(f"{path}: {e}") from e
 
 
+def distilled_steps(model: TwoCharacterModel) -> int | None:
+    """The DDIM step count a distilled student was trained for (``--distill-steps`` in its training
+    config), or None for a model trained on the data (any step count)."""
+    train_config = model.meta.get("train_config") or {}
+    return int(train_config["distill_steps"]) if train_config.get("distill_from") else None
+
+
+def warn_step_mismatch(model: TwoCharacterModel, num_steps: int, where: str | Path = "model") -> bool:
+    """Print a warning (and return True) when a distilled student is sampled at another step count
+    than it was distilled for: each of its steps jumps the teacher's several, so its grid is fixed."""
+    steps = distilled_steps(model)
+    if steps is None or steps == num_steps:
+        return False
+    print(f"warning: {where} is a student distilled for {steps} DDIM steps, sampled here at {num_steps} "
+          f"(--ddim-steps {steps} is what it was trained for)", flush=True)
+    return True
+
+
 def load_default() -> TwoCharacterModel:
     """The built-in model (``DEFAULT_MODEL_PATH``)."""
     return load_model(DEFAULT_MODEL_PATH)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -23,7 +24,8 @@ import optax
 from mcia import checkpoint
 from mcia import representation as rep
 from mcia.data.dataset import DatasetConfig
-from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser, count_params
+from mcia.diffusion.denoiser import DenoiserApply, DenoiserConfig, InteractionDenoiser, count_params
+from mcia.diffusion.distill import TeacherFn, distill_batch
 from mcia.diffusion.losses import LossTerms, LossWeights, diffusion_loss
 from mcia.diffusion.schedule import Schedule, cosine_schedule, q_sample
 
@@ -52,6 +54,12 @@ class TrainConfig:
     prefix_prob: float = 0.5
     prefix_frames: int = 10  # observed frames of a prefix-conditioned sample
     init_from: str = ""  # a model.msgpack to start from (fine-tuning); "" = random initialisation
+    # Sampler distillation (mcia/diffusion/distill.py): a teacher model.msgpack. The run then trains a
+    # student sampled at distill_steps DDIM steps to take, at each of them, the step the teacher takes
+    # in distill_substeps; it starts from the teacher unless init_from is given. "" = plain training.
+    distill_from: str = ""
+    distill_steps: int = 4  # DDIM steps the student is sampled at (SamplerConfig.num_steps)
+    distill_substeps: int = 5  # teacher DDIM steps per student step
     ema_decay: float = 0.999  # decay of the parameters' moving average (what sampling uses)
     diffusion_steps: int = 1000  # steps of the noise schedule
     # bookkeeping
@@ -60,6 +68,13 @@ class TrainConfig:
     ckpt_every: int = 500  # steps between checkpoints
     val_windows: int = 256  # held-out windows of the validation loss
     seed: int = 0  # PRNG seed (initialisation, batches, noise)
+
+    def __post_init__(self):
+        if self.distill_steps < 1 or self.distill_substeps < 1:
+            raise ValueError(f"TrainConfig: distill_steps and distill_substeps must be >= 1, got "
+                             f"{self.distill_steps}, {self.distill_substeps}")
+        if not 0.0 <= self.prefix_prob <= 1.0:
+            raise ValueError(f"TrainConfig: prefix_prob must lie in [0, 1], got {self.prefix_prob}")
 
     def denoiser_config(self, num_motion_types: int = 1) -> DenoiserConfig:
         """The network's config for data with ``num_motion_types`` motion types."""
@@ -129,22 +144,25 @@ def make_train_step(
     weights: LossWeights = LossWeights(),
     motion_type: int = 0,
     null_type: int = 1,
+    teacher: tuple[TeacherFn, Any] | None = None,
 ):
     """Returns a jitted ``step(state, data [N, 2, F, 262] un-normalised, frame_valid [N, F] | None,
     feature_valid [262] | None) -> (state, LossTerms)``. The validity masks (1 = real data) are
     mirror- and swap-invariant by construction (per frame, shared by both persons; per feature,
-    the same for left and right), so they survive the augmentation unchanged."""
+    the same for left and right), so they survive the augmentation unchanged.
+
+    ``teacher = (apply(params, x, t, motion_type) -> x0, params)`` makes it a distillation step
+    (:mod:`mcia.diffusion.distill`): windows are noised to the student's ``config.distill_steps``
+    grid and the target is the teacher's ``config.distill_substeps``-step jump instead of the data."""
     tx = make_optimizer(config)
 
-    def loss_fn(params, x0, t, noise, types, dropout_key, mask, given):
-        x_t = q_sample(schedule, x0, t, noise)
-        x_t = jnp.where(given > 0, x0, x_t)  # observed frames enter clean
+    def loss_fn(params, x_t, t, target, types, dropout_key, mask):
         pred = model.apply(params, x_t, t, types, deterministic=False, rngs={"dropout": dropout_key})
-        terms = diffusion_loss(pred, x0, t, stats, weights, mask)
+        terms = diffusion_loss(pred, target, t, stats, weights, mask)
         return terms.total, terms
 
     @jax.jit
-    def step(state: TrainState, data: jax.Array, frame_valid: jax.Array | None = None,
+    def step(state: TrainState, teacher_params, data: jax.Array, frame_valid: jax.Array | None = None,
              feature_valid: jax.Array | None = None):
         key, k_idx, k_aug, k_t, k_noise, k_drop, k_cfg, k_pre = jax.random.split(state.key, 8)
         idx = jax.random.randint(k_idx, (config.batch_size,), 0, data.shape[0])
@@ -152,13 +170,20 @@ def make_train_step(
         raw = data[idx]
         raw = jax.vmap(rep.augment)(jax.random.split(k_aug, config.batch_size), raw)
         x0 = rep.normalize(raw, stats)
-        t = jax.random.randint(k_t, (config.batch_size,), 0, schedule.betas.shape[0])
         noise = jax.random.normal(k_noise, x0.shape)
         drop = jax.random.uniform(k_cfg, (config.batch_size,)) < config.cfg_drop
         types = jnp.where(drop, null_type, motion_type).astype(jnp.int32)
-        (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, x0, t, noise, types, k_drop, mask, prefix_mask(k_pre, x0.shape, config)
-        )
+        given = prefix_mask(k_pre, x0.shape, config)
+        if teacher is None:
+            t = jax.random.randint(k_t, (config.batch_size,), 0, schedule.betas.shape[0])
+            x_t = jnp.where(given > 0, x0, q_sample(schedule, x0, t, noise))  # observed frames enter clean
+            target = x0
+        else:
+            index = jax.random.randint(k_t, (config.batch_size,), 0, config.distill_steps)
+            x_t, t, target = distill_batch(functools.partial(teacher[0], teacher_params), schedule, x0, given, index,
+                                           noise, types, config.distill_steps, config.distill_substeps)
+        (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, x_t, t, target, types, k_drop,
+                                                                       mask)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         ema = jax.tree_util.tree_map(
@@ -166,7 +191,9 @@ def make_train_step(
         )
         return TrainState(state.step + 1, params, ema, opt_state, key), terms
 
-    return step
+    teacher_params = None if teacher is None else teacher[1]
+    return lambda state, data, frame_valid=None, feature_valid=None: step(state, teacher_params, data, frame_valid,
+                                                                          feature_valid)
 
 
 def prefix_mask(key: jax.Array, shape: tuple, config: TrainConfig) -> jax.Array:
@@ -202,21 +229,35 @@ def make_eval_loss(
     stats: rep.NormStats,
     weights: LossWeights = LossWeights(),
     motion_type: int = 0,
+    teacher: tuple[TeacherFn, Any] | None = None,
 ):
-    """A deterministic validation loss: fixed windows, fixed steps spread over [0, T), fixed noise."""
+    """A deterministic validation loss: fixed windows, fixed steps spread over [0, T), fixed noise.
+    With a ``teacher`` (distillation, :func:`make_train_step`): the windows cycle through the
+    student's steps, their first ``config.prefix_frames`` frames observed for both persons (how
+    scenes use the model), and the target is the teacher's jump."""
 
     @jax.jit
-    def eval_loss(params, data: jax.Array, key: jax.Array, frame_valid: jax.Array | None = None,
+    def eval_loss(params, teacher_params, data: jax.Array, key: jax.Array, frame_valid: jax.Array | None = None,
                   feature_valid: jax.Array | None = None) -> LossTerms:
         n = data.shape[0]
         x0 = rep.normalize(data, stats)
-        t = (jnp.arange(n) * schedule.betas.shape[0] // n).astype(jnp.int32)
         noise = jax.random.normal(key, x0.shape)
-        x_t = q_sample(schedule, x0, t, noise)
-        pred = model.apply(params, x_t, t, jnp.full((n,), motion_type, jnp.int32), deterministic=True)
-        return diffusion_loss(pred, x0, t, stats, weights, loss_mask(frame_valid, feature_valid))
+        types = jnp.full((n,), motion_type, jnp.int32)
+        if teacher is None:
+            t = (jnp.arange(n) * schedule.betas.shape[0] // n).astype(jnp.int32)
+            x_t, target = q_sample(schedule, x0, t, noise), x0
+        else:
+            given = jnp.broadcast_to((jnp.arange(x0.shape[2]) < config.prefix_frames)[None, None, :, None],
+                                     (n, 2, x0.shape[2], 1)).astype(jnp.float32)
+            x_t, t, target = distill_batch(functools.partial(teacher[0], teacher_params), schedule, x0, given,
+                                           jnp.arange(n) % config.distill_steps, noise, types, config.distill_steps,
+                                           config.distill_substeps)
+        pred = model.apply(params, x_t, t, types, deterministic=True)
+        return diffusion_loss(pred, target, t, stats, weights, loss_mask(frame_valid, feature_valid))
 
-    return eval_loss
+    teacher_params = None if teacher is None else teacher[1]
+    return lambda params, data, key, frame_valid=None, feature_valid=None: eval_loss(
+        params, teacher_params, data, key, frame_valid, feature_valid)
 
 
 CSV_FIELDS = ["step", "loss", "mse", "velocity", "bone_length", "foot_skating", "distance_map",
@@ -304,7 +345,11 @@ def resume_or_init(config: TrainConfig, model: InteractionDenoiser, out: Path) -
     state = init_state(config, model, jax.random.PRNGKey(config.seed))
     ckpt_path = out / "checkpoint.msgpack"
     if not ckpt_path.exists():
-        return (_init_from(state, config.init_from, model_config) if config.init_from else state), []
+        init = config.init_from
+        if not init and config.distill_from:  # a student starts as its teacher when it has the teacher's size
+            teacher_model = checkpoint.load(config.distill_from)[1].get("model")
+            init = config.distill_from if teacher_model == dataclasses.asdict(model_config) else ""
+        return (_init_from(state, init, model_config) if init else state), []
     state, meta = checkpoint.load(ckpt_path, state)
     if meta.get("model") != dataclasses.asdict(model_config):
         raise ValueError(f"{ckpt_path}: checkpoint is of another model config {meta.get('model')}")
@@ -335,13 +380,33 @@ def checkpoint_step(out: Path, state: TrainState, rows: list[dict], meta: dict, 
         _plot_log(rows, out / "loss.png")
 
 
+def load_teacher(config: TrainConfig, stats: rep.NormStats, motion_types: tuple[str, ...]) -> tuple[TeacherFn, Any]:
+    """``(apply, params)`` of the model ``config.distill_from``, checked to share this run's
+    normalisation statistics and motion types (a student learns in its teacher's feature space)."""
+    from mcia.diffusion.pretrained import load_model
+
+    teacher = load_model(config.distill_from)
+    if teacher.motion_types != tuple(motion_types):
+        raise ValueError(f"--distill-from {config.distill_from}: the teacher's motion types {teacher.motion_types} "
+                         f"are not this run's {tuple(motion_types)}")
+    for name, ours, theirs in zip(("mean", "std"), stats, teacher.stats):
+        worst = float(np.max(np.abs(np.asarray(ours) - np.asarray(theirs)) / (np.abs(np.asarray(theirs)) + 1e-6)))
+        if worst > 1e-4:
+            raise ValueError(f"--distill-from {config.distill_from}: the teacher was trained on other data (its "
+                             f"normalisation {name} differs from this dataset's by up to {worst:.2g} relative); "
+                             f"give the teacher's --data")
+    return DenoiserApply(teacher.config), teacher.params
+
+
 def _compiled_steps(config: TrainConfig, model: InteractionDenoiser, stats: rep.NormStats, weights: LossWeights,
                     motion_types: tuple[str, ...]):
-    """-> (train step, validation loss) for the run's motion type (the null type is the last row)."""
+    """-> (train step, validation loss) for the run's motion type (the null type is the last row);
+    distillation steps when ``config.distill_from`` names a teacher."""
     schedule = cosine_schedule(config.diffusion_steps)
     motion_index = motion_types.index(config.motion_type)
-    return (make_train_step(config, model, schedule, stats, weights, motion_index, len(motion_types)),
-            make_eval_loss(config, model, schedule, stats, weights, motion_index))
+    teacher = load_teacher(config, stats, motion_types) if config.distill_from else None
+    return (make_train_step(config, model, schedule, stats, weights, motion_index, len(motion_types), teacher),
+            make_eval_loss(config, model, schedule, stats, weights, motion_index, teacher))
 
 
 def _validation(eval_fn, state: TrainState, data: _Data) -> dict:

@@ -186,7 +186,8 @@ def versus_paper_entries(method: str, n: int, ours, paper, fid_reference: dict) 
 
 
 def versus_paper_markdown(entries: list[dict], space: SpaceConfig, model: str, paper_model: str) -> list[str]:
-    models = f" (model `{Path(model).name}` against `{Path(paper_model).name}`)" if paper_model else ""
+    short = lambda path: "/".join(Path(path).parts[-2:])  # noqa: E731  e.g. salsa/model.msgpack
+    models = f" (model `{short(model)}` against `{short(paper_model)}`)" if paper_model else ""
     lines = ["", f"## This space ({space.order} order, {space.layout} layout, {space.sampler.num_steps} DDIM steps) "
              f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.sampler.num_steps} steps)"
              f"{models}",

@@ -152,3 +152,15 @@ def test_a_student_sampled_off_its_grid_is_warned(capsys):
     assert not pretrained.warn_step_mismatch(student, 4) and not pretrained.warn_step_mismatch(plain, 20)
     assert pretrained.warn_step_mismatch(student, 20, "s.msgpack")
     assert "distilled for 4 DDIM steps, sampled here at 20" in capsys.readouterr().out
+
+
+def test_versus_paper_header_names_a_student_and_its_teacher():
+    from experiments.evaluate import versus_paper_markdown
+    from mcia.interaction.space import SpaceConfig
+
+    entry = {"method": "InterGen†", "characters": 16, "statistic": "FID_g", "difference": 4.5, "ci95": (4.0, 5.0),
+             "verdict": "worse"}
+    both = versus_paper_markdown([entry], SpaceConfig(), "runs/student/model.msgpack", "assets/salsa/model.msgpack")
+    assert "model `student/model.msgpack` against `salsa/model.msgpack`" in both[1]
+    assert "| InterGen† | 16 | FID_g | +4.5 | [+4, +5] | worse |" in both
+    assert "against `" not in versus_paper_markdown([entry], SpaceConfig(), "runs/student/model.msgpack", "")[1]

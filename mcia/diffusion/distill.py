@@ -26,11 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcia.diffusion.sampler import inpaint
-from mcia.diffusion.schedule import Schedule, ddim_step, ddim_timesteps
+from mcia.diffusion.sampler import SamplerConfig, denoise_step, inpaint
+from mcia.diffusion.schedule import Schedule, ddim_timesteps, q_sample
 
 # teacher_fn(x [B, 2, F, 262], t [B] int, motion_type [B] int) -> x0 [B, 2, F, 262] (inference mode)
 TeacherFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+# The teacher's steps are the sampler's (clean observed input, inpainting, eta 0, one network call);
+# num_steps is unused here (the steps are given).
+TEACHER_SAMPLER = SamplerConfig()
 
 
 def student_grid(num_train_steps: int, student_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -62,10 +65,13 @@ def teacher_jump(teacher_fn: TeacherFn, schedule: Schedule, z_t: jax.Array, t: j
     chex.assert_equal_shape([z_t, observed])
     times = teacher_substeps(t, t_next, substeps)  # [B, k + 1]
 
+    unused_key = jax.random.PRNGKey(0)  # eta 0: no noise is drawn
+
     def step(z, pair):
         tj, tj1 = pair
-        x0 = inpaint(teacher_fn(inpaint(z, observed, mask), tj, motion_type), observed, mask)
-        return ddim_step(schedule, z, x0, tj, tj1), None
+        z_next, _ = denoise_step(teacher_fn, schedule, TEACHER_SAMPLER, z, tj, tj1, unused_key, observed, mask,
+                                 motion_type)
+        return z_next, None
 
     z, _ = jax.lax.scan(step, z_t, (times[:, :-1].T, times[:, 1:].T))
     return z
@@ -97,9 +103,7 @@ def distill_batch(teacher_fn: TeacherFn, schedule: Schedule, x0: jax.Array, give
     grid_t, grid_next = student_grid(schedule.num_steps, student_steps)
     t = jnp.asarray(grid_t)[step_index]
     t_next = jnp.asarray(grid_next)[step_index]
-    a = schedule.sqrt_alphas_cumprod[t].reshape(-1, 1, 1, 1)
-    b = schedule.sqrt_one_minus_alphas_cumprod[t].reshape(-1, 1, 1, 1)
-    z_t = a * x0 + b * noise
+    z_t = q_sample(schedule, x0, t, noise)
     z_next = teacher_jump(teacher_fn, schedule, z_t, t, t_next, x0, given, motion_type, substeps)
     target = inpaint(one_step_target(schedule, z_t, z_next, t, t_next), x0, given)
     return inpaint(z_t, x0, given), t, jax.lax.stop_gradient(target)

@@ -91,13 +91,13 @@ def predict_x0(
     null_motion_type: int | None = None,
 ) -> jnp.ndarray:
     """``x0 = g(x_t, t)`` for a batch of windows ``x_t [B, 2, F, 262]`` at one step ``t`` (int
-    scalar), motion types ``[B]`` int.
+    scalar, or ``[B]``: one per window), motion types ``[B]`` int.
 
     With ``cfg_scale != 1``: ``x0_uncond + cfg_scale · (x0_cond − x0_uncond)``, both from ONE
     network call on a batch of 2B (conditional, null type).
     """
     b = x_t.shape[0]
-    tt = jnp.full((b,), t, jnp.int32)
+    tt = jnp.broadcast_to(jnp.asarray(t, jnp.int32), (b,))
     motion_type = jnp.broadcast_to(jnp.asarray(motion_type, jnp.int32), (b,))
     if cfg_scale == 1.0:
         return denoise_fn(x_t, tt, motion_type)
@@ -311,8 +311,8 @@ def denoise_step(
     """One step of Algorithm 1 for a batch of windows: predict x0 (one network call for the
     batch), inpaint, align, guide, DDIM.
 
-    x_t, observed, mask: ``[B, 2, F, 262]``; t, t_prev int scalars (``t_prev < 0``: the last
-    step); motion_type ``[B]``; guide_batch: ``x0 [B, ...] -> guided x0`` (e.g. each window
+    x_t, observed, mask: ``[B, 2, F, 262]``; t, t_prev int scalars, or ``[B]`` (``t_prev < 0``: the
+    last step); motion_type ``[B]``; guide_batch: ``x0 [B, ...] -> guided x0`` (e.g. each window
     guided by :func:`guide`, or a Jacobi scheme guiding all windows against each other's
     current x0); align: ``x0 -> x0`` (:func:`seam_aligner`). -> (x_{t_prev}, x0) ``[B, 2, F, 262]``.
     """

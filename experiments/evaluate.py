@@ -287,7 +287,8 @@ def main(argv: list[str] | None = None) -> dict:
                       f" ({run_s:.1f} s run)", flush=True)
     claims = [c for n in config.characters for c in claim_entries(results, n, fid_reference)]
     notes = [f"Seeds {config.seeds} (the same keys for every method), {config.clips} clips an episode "
-             f"({config.clips - 1} transitions per character), {config.space.sampler.num_steps} DDIM steps, model "
+             f"({config.clips - 1} transitions per character), {config.space.sampler.num_steps} DDIM steps"
+             f"{'' if config.space.guidance.enabled else ', cross-group guidance off for every method (--no-guidance)'}, model "
              f"`{Path(config.model).name}`. In brackets: the paper's Table 1 (one number per method, size not stated).",
              "",
              f"TS: peak of the mean jerk curve over ±{EV.TS_HALF} frames around every clip seam of every real character "

@@ -100,6 +100,19 @@ def test_ddim_timesteps():
         ddim_timesteps(10, 11)
 
 
+def test_ddim_timesteps_trailing():
+    """Trailing spacing: evenly spaced from T − 1 down, the last step at T/S − 1, not at t = 0."""
+    assert ddim_timesteps(1000, 4, "trailing").tolist() == [999, 749, 499, 249]
+    ts = ddim_timesteps(1000, 20, "trailing")
+    assert ts.dtype == np.int32 and ts[0] == 999 and ts[-1] == 49 and np.all(-np.diff(ts) == 50)
+    np.testing.assert_array_equal(ddim_timesteps(10, 10, "trailing"), ddim_timesteps(10, 10))  # every step: the same
+    assert ddim_timesteps(1000, 1, "trailing").tolist() == [999]
+    with pytest.raises(ValueError, match="spacing must be one of"):
+        ddim_timesteps(1000, 4, "leading")
+    with pytest.raises(ValueError, match="SamplerConfig.spacing"):
+        SamplerConfig(spacing="even")
+
+
 @variants
 def test_ddim_with_exact_x0_follows_the_forward_process(schedule, variant):
     """Given the true x0, deterministic DDIM keeps ε fixed: x_{t'} = √ᾱ_{t'} x0 + √(1−ᾱ_{t'}) ε,
@@ -312,7 +325,8 @@ def test_classifier_free_guidance_combines_conditional_and_null():
         sample(denoise, jax.random.PRNGKey(0), observed, mask, config, 1)
 
 
-def test_sampler_matches_ddim_on_gaussian_data(schedule):
+@pytest.mark.parametrize("spacing", ["linspace", "trailing"])
+def test_sampler_matches_ddim_on_gaussian_data(schedule, spacing):
     """With the exact posterior-mean denoiser for data ~ N(μ, σ²), each DDIM step is affine, so a
     sample is ``gain · z + offset`` for the initial noise z; the sampler must reproduce the gain
     and offset of an independent float64 recursion (checks noise, timesteps and coefficients).
@@ -327,7 +341,7 @@ def test_sampler_matches_ddim_on_gaussian_data(schedule):
 
     def affine_map(num_steps):
         acp64 = np.asarray(acp, np.float64)
-        ts = ddim_timesteps(1000, num_steps)
+        ts = ddim_timesteps(1000, num_steps, spacing)
         gain, offset = 1.0, 0.0
         for t, t_prev in zip(ts, list(ts[1:]) + [-1]):
             a, a_prev = acp64[t], (1.0 if t_prev < 0 else acp64[t_prev])
@@ -340,8 +354,10 @@ def test_sampler_matches_ddim_on_gaussian_data(schedule):
 
     observed = jnp.zeros((2, 4, D))
     key = jax.random.PRNGKey(0)
-    draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, SamplerConfig(num_steps=20, decode="positions"), 0))(key)
     z = jax.random.normal(jax.random.split(key)[0], observed.shape)  # the sampler's initial noise
-    gain, offset = affine_map(20)
-    np.testing.assert_allclose(draw, gain * z + offset, atol=2e-4)
+    for steps in (20, 4):
+        config = SamplerConfig(num_steps=steps, spacing=spacing, decode="positions")
+        draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, config, 0))(key)
+        gain, offset = affine_map(steps)
+        np.testing.assert_allclose(draw, gain * z + offset, atol=2e-4)
     assert abs(affine_map(1000)[0] - sigma) < 1e-3 and abs(affine_map(1000)[1] - mu) < 1e-3

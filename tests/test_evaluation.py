@@ -224,3 +224,17 @@ def test_partnered_share_counts_real_partners_only():
     real = jnp.broadcast_to(jnp.asarray([1.0, 1.0, 1.0, 0.0]), (3, 4))
     share = jax.jit(EV.partnered_share)(partner, real)
     np.testing.assert_allclose(share, 4 / 9, rtol=1e-6)
+
+
+def test_space_for_keeps_a_caller_s_no_guidance():
+    """Independent pairs never guide; the others guide unless the caller turned guidance off
+    (``--no-guidance`` was once overridden by the method, silently measuring the guided space)."""
+    from mcia.evaluation.methods import space_for
+
+    guided, unguided = S.SpaceConfig(), S.SpaceConfig(guidance=GuidanceConfig(enabled=False))
+    assert space_for("InterGen†", guided).guidance.enabled and space_for("Ours", guided).guidance.enabled
+    assert not space_for("InterGen", guided).guidance.enabled
+    assert not space_for("independent_pairs_grid", guided).guidance.enabled
+    for method in ("InterGen†", "Ours", "keep_partners", "InterGen"):
+        assert not space_for(method, unguided).guidance.enabled, method
+    assert space_for("InterGen†", guided).sampler == guided.sampler  # nothing else is touched

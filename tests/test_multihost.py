@@ -8,7 +8,7 @@ which starts ``jax.distributed`` itself) on a tiny random model, then a scene ro
 batched evaluation on a mesh spanning both processes, and saves what it gathered. The reference
 is the same worker in one process with two forced host devices: the same mesh shape, so the same
 program but for where the collectives run. A third run kills process 1 of a two-process
-``python -m experiments.ppo`` mid-training and times how long process 0 takes to stop.
+``python -m experiments.ppo`` once training has started and times how long process 0 takes to stop.
 
 Every child runs under a timeout and is killed when the test ends, whatever happens.
 """
@@ -38,6 +38,7 @@ PEER_TIMEOUT_S = 10  # MCIA_PEER_TIMEOUT of the children: a silent peer is dead 
 # process on a Sapphire Rapids core, ~150 on an AVX2 EPYC core (the three workers took 327 s in a
 # full suite there); generous, because the cores are shared (CI, other jobs).
 RUN_TIMEOUT_S = 900
+TRAINING_BAR = re.compile(r"(^|\r)ppo:\s+\d+%", re.M)  # experiments.ppo's progress bar (tqdm), once training starts
 KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this after a process is killed
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "2", "--ddim-steps", "1", "--bank-size", "2", "--episode-clips", "2",
@@ -266,8 +267,12 @@ def test_evaluation_two_processes_equal_one_process(runs):
 
 
 def test_killed_process_ends_the_run(runs):
-    """``python -m experiments.ppo`` in two processes with one --out; process 1 is killed after
-    the first checkpoint; process 0 must stop with an error within KILL_BOUND_S."""
+    """``python -m experiments.ppo`` in two processes with one --out; process 1 is killed once
+    process 0 has started training (its progress bar is up: calibration done, the training program
+    next, whose first collective needs process 1); process 0 must stop with an error within
+    KILL_BOUND_S. (Waiting for the first checkpoint instead cost ~25 s more: process 1 compiles
+    everything again, because JAX's CPU cache key holds the process's own topology and only
+    process 0 writes the cache, so process 1 never reads the workers' programs.)"""
     tmp, port = runs["tmp"], _free_port()
     out = tmp / "killed"
     argv = [sys.executable, "-m", "experiments.ppo", *MAIN_FLAGS, "--model", str(runs["model"]), "--out", str(out),
@@ -278,12 +283,12 @@ def test_killed_process_ends_the_run(runs):
         for pid in range(2):
             _spawn(procs, argv, _env(1, port, pid, tmp / "cache"), logs[pid])
         deadline = time.monotonic() + RUN_TIMEOUT_S
-        while not (out / "checkpoint.msgpack").exists():
+        while not TRAINING_BAR.search(logs[0].read_text()):
             if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
-                pytest.fail(f"the run did not reach its first checkpoint (exit codes {[p.poll() for p in procs]}):\n"
+                pytest.fail(f"the run did not start training (exit codes {[p.poll() for p in procs]}):\n"
                             + _story(logs))
             time.sleep(0.2)
-        print(f"\nfirst checkpoint {time.monotonic() - t_start:.1f} s after the start")
+        print(f"\nprocess 0 started training {time.monotonic() - t_start:.1f} s after the start")
         os.killpg(procs[1].pid, signal.SIGKILL)
         t_kill = time.monotonic()
         code = _wait(procs[:1], KILL_BOUND_S, logs[:1])[0]

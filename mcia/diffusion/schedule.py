@@ -86,8 +86,18 @@ def q_sample(schedule: Schedule, x0: jnp.ndarray, t: jnp.ndarray, noise: jnp.nda
     return a * x0 + b * noise
 
 
-def ddim_timesteps(num_train_steps: int, num_sample_steps: int) -> np.ndarray:
-    """Evenly spaced sub-sequence of training timesteps, descending: ``[num_train_steps − 1, ..., 0]``.
+DDIM_SPACINGS = ("linspace", "trailing")
+
+
+def ddim_timesteps(num_train_steps: int, num_sample_steps: int, spacing: str = "linspace") -> np.ndarray:
+    """A descending sub-sequence of training timesteps for the DDIM sampler.
+
+    ``spacing``: "linspace" spreads them evenly over ``[num_train_steps − 1, ..., 0]`` (the first
+    DDIM implementations), so the last network call is at t = 0, where the input is already clean
+    (√(1 − ᾱ_0) ≈ 0.006 under the cosine schedule) and only polishes; "trailing" (Lin et al. 2024,
+    "Common diffusion noise schedules and sample steps are flawed") takes
+    ``round(T − i T / S) − 1`` for ``i = 0..S−1`` (1000, 4 steps: 999, 749, 499, 249), so every
+    call denoises and the last one lands on x0 from a real noise level.
 
     Returns ``[num_sample_steps]`` int32 (static: a NumPy array, so it can size a ``lax.scan``).
     """
@@ -95,6 +105,11 @@ def ddim_timesteps(num_train_steps: int, num_sample_steps: int) -> np.ndarray:
         raise ValueError(
             f"ddim_timesteps: num_sample_steps must lie in [1, {num_train_steps}], got {num_sample_steps}"
         )
+    if spacing not in DDIM_SPACINGS:
+        raise ValueError(f"ddim_timesteps: spacing must be one of {DDIM_SPACINGS}, got {spacing!r}")
+    if spacing == "trailing":
+        steps = np.round(num_train_steps - np.arange(num_sample_steps) * num_train_steps / num_sample_steps) - 1
+        return steps.astype(np.int32)
     if num_sample_steps == 1:
         return np.array([num_train_steps - 1], dtype=np.int32)
     steps = np.round(np.linspace(0, num_train_steps - 1, num_sample_steps)).astype(np.int32)

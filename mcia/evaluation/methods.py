@@ -34,8 +34,9 @@ PAPER_TABLE1 = {"InterGen": {"TS": 0.073, "HD": 0.567}, "InterGen†": {"TS": 0.
 
 
 def space_for(method: str, space: SpaceConfig) -> SpaceConfig:
-    """The method's interaction space: the cross-group guidance is off for independent pairs."""
-    guidance = dataclasses.replace(space.guidance, enabled=method not in INDEPENDENT)
+    """The method's interaction space: the cross-group guidance is off for independent pairs, and
+    for every method when the caller turned it off (``--no-guidance``: an ablation, not a method)."""
+    guidance = dataclasses.replace(space.guidance, enabled=space.guidance.enabled and method not in INDEPENDENT)
     return dataclasses.replace(space, guidance=guidance)
 
 

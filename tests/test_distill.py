@@ -151,7 +151,11 @@ def test_a_student_sampled_off_its_grid_is_warned(capsys):
     assert pretrained.distilled_steps(student) == 4 and pretrained.distilled_steps(plain) is None
     assert not pretrained.warn_step_mismatch(student, 4) and not pretrained.warn_step_mismatch(plain, 20)
     assert pretrained.warn_step_mismatch(student, 20, "s.msgpack")
-    assert "distilled for 4 DDIM steps, sampled here at 20" in capsys.readouterr().out
+    assert pretrained.warn_step_mismatch(student, 4, "s.msgpack", "trailing")  # the right count on another grid
+    assert not pretrained.warn_step_mismatch(plain, 4, "m.msgpack", "trailing")  # a plain model takes any grid
+    out = capsys.readouterr().out
+    assert "distilled for 4 linspace DDIM steps, sampled here at 20 linspace" in out
+    assert "sampled here at 4 trailing" in out
 
 
 def test_versus_paper_header_names_a_student_and_its_teacher():

@@ -170,14 +170,16 @@ def distilled_steps(model: TwoCharacterModel) -> int | None:
     return int(train_config["distill_steps"]) if train_config.get("distill_from") else None
 
 
-def warn_step_mismatch(model: TwoCharacterModel, num_steps: int, where: str | Path = "model") -> bool:
-    """Print a warning (and return True) when a distilled student is sampled at another step count
-    than it was distilled for: each of its steps jumps the teacher's several, so its grid is fixed."""
+def warn_step_mismatch(model: TwoCharacterModel, num_steps: int, where: str | Path = "model",
+                       spacing: str = "linspace") -> bool:
+    """Print a warning (and return True) when a distilled student is sampled on another grid than
+    it was distilled for (another step count, or a ``spacing`` other than the "linspace" grid of
+    ``distill.student_grid``): each of its steps jumps the teacher's several, so its grid is fixed."""
     steps = distilled_steps(model)
-    if steps is None or steps == num_steps:
+    if steps is None or (steps == num_steps and spacing == "linspace"):
         return False
-    print(f"warning: {where} is a student distilled for {steps} DDIM steps, sampled here at {num_steps} "
-          f"(--ddim-steps {steps} is what it was trained for)", flush=True)
+    print(f"warning: {where} is a student distilled for {steps} linspace DDIM steps, sampled here at {num_steps} "
+          f"{spacing} (--ddim-steps {steps} --ddim-spacing linspace is what it was trained for)", flush=True)
     return True
 
 

@@ -83,12 +83,13 @@ def choose_model(config: BenchConfig):
     """(description, TwoCharacterModel) by the precedence in the module docstring."""
     from benchmarks.sampler import random_model
     from mcia.diffusion import pretrained
+    from mcia.cli import portable
     from mcia.diffusion.denoiser import DenoiserConfig
 
     if config.model:
         return f"model {config.model}", pretrained.load_model(config.model)
     if pretrained.DEFAULT_MODEL_PATH.is_file():
-        return f"built-in model {pretrained.DEFAULT_MODEL_PATH}", pretrained.load_default()
+        return f"built-in model {portable(str(pretrained.DEFAULT_MODEL_PATH))}", pretrained.load_default()
     if config.fallback_model and Path(config.fallback_model).is_file():
         return f"checkpoint {config.fallback_model}", pretrained.load_model(config.fallback_model)
     return "CPU default config, random parameters", random_model(DenoiserConfig.cpu_default(num_motion_types=1))

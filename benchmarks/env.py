@@ -82,8 +82,8 @@ class BenchConfig:
 def choose_model(config: BenchConfig):
     """(description, TwoCharacterModel) by the precedence in the module docstring."""
     from benchmarks.sampler import random_model
-    from mcia.diffusion import pretrained
     from mcia.cli import portable
+    from mcia.diffusion import pretrained
     from mcia.diffusion.denoiser import DenoiserConfig
 
     if config.model:

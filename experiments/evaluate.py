@@ -236,7 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     sharding.maybe_initialize_distributed()  # before anything else touches the devices
     t_start = time.time()
     model = pretrained.load_model(config.model)
-    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model, config.space.sampler.spacing)
+    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model, config.space.sampler.timestep_spacing)
     net = model.net()
     paper_net = pretrained.load_model(config.paper_model).net() if config.paper_model else net
     ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)

@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
     check_outputs(config)
     policy = policy_by_name(config.planner, config.matchings_only)
     model = pretrained.load_model(config.model)
-    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model, config.space.sampler.spacing)
+    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model, config.space.sampler.timestep_spacing)
     net = model.net()
     space = config.space
     t0 = time.time()

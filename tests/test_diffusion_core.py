@@ -109,8 +109,8 @@ def test_ddim_timesteps_trailing():
     assert ddim_timesteps(1000, 1, "trailing").tolist() == [999]
     with pytest.raises(ValueError, match="spacing must be one of"):
         ddim_timesteps(1000, 4, "leading")
-    with pytest.raises(ValueError, match="SamplerConfig.spacing"):
-        SamplerConfig(spacing="even")
+    with pytest.raises(ValueError, match="SamplerConfig.timestep_spacing"):
+        SamplerConfig(timestep_spacing="even")
 
 
 @variants
@@ -356,7 +356,7 @@ def test_sampler_matches_ddim_on_gaussian_data(schedule, spacing):
     key = jax.random.PRNGKey(0)
     z = jax.random.normal(jax.random.split(key)[0], observed.shape)  # the sampler's initial noise
     for steps in (20, 4):
-        config = SamplerConfig(num_steps=steps, spacing=spacing, decode="positions")
+        config = SamplerConfig(num_steps=steps, timestep_spacing=spacing, decode="positions")
         draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, config, 0))(key)
         gain, offset = affine_map(steps)
         np.testing.assert_allclose(draw, gain * z + offset, atol=2e-4)

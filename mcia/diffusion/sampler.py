@@ -51,7 +51,8 @@ class SamplerConfig:
     num_steps: int = dataclasses.field(default=20, metadata={"flag": "ddim-steps"})
     # Where the steps sit on the 1000 (schedule.ddim_timesteps): "linspace" ends with a call at t = 0
     # (clean input: a polish, not a denoising step); "trailing" ends at t = T/S − 1
-    spacing: Literal["linspace", "trailing"] = dataclasses.field(default="linspace", metadata={"flag": "ddim-spacing"})
+    timestep_spacing: Literal["linspace", "trailing"] = dataclasses.field(default="linspace",
+                                                                          metadata={"flag": "ddim-spacing"})
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
     eta: float = 0.0  # DDIM stochasticity; 0 = deterministic given the initial noise
     # Feed the observed entries to the network clean (not noised) at every step, as models trained
@@ -81,8 +82,8 @@ class SamplerConfig:
                 raise ValueError(f"SamplerConfig.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.num_steps < 1:
             raise ValueError(f"SamplerConfig: num_steps must be >= 1, got {self.num_steps}")
-        if self.spacing not in DDIM_SPACINGS:
-            raise ValueError(f"SamplerConfig.spacing must be one of {DDIM_SPACINGS}, got {self.spacing!r}")
+        if self.timestep_spacing not in DDIM_SPACINGS:
+            raise ValueError(f"SamplerConfig.timestep_spacing must be one of {DDIM_SPACINGS}, got {self.timestep_spacing!r}")
         if self.eta < 0.0:
             raise ValueError(f"SamplerConfig: eta must be >= 0, got {self.eta}")
 
@@ -360,7 +361,7 @@ def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfi
     window, not every step's x0, is measured: decoded at every step, partners drift apart
     (unconditional median hip distance 0.98 m against the data's 0.72). -> :class:`Denoised`."""
     decode = window_decoder(jnp.broadcast_to(mask, observed.shape), stats, config)
-    timesteps = ddim_timesteps(schedule.num_steps, config.num_steps, config.spacing)
+    timesteps = ddim_timesteps(schedule.num_steps, config.num_steps, config.timestep_spacing)
     previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
     if jnp.ndim(key) == 2:  # one key per window
         noise_key, step_key = jnp.swapaxes(jax.vmap(jax.random.split)(key), 0, 1)

@@ -813,3 +813,25 @@ def test_smoothed_rigid_step_is_an_ascent_direction_and_spares_observed_frames()
     np.testing.assert_allclose(smooth[:H], np.eye(W)[:H])  # observed frames untouched
     np.testing.assert_allclose(smooth.sum(axis=1), 1.0, rtol=1e-6)
     assert np.all(np.linalg.eigvalsh(0.5 * (smooth[H:, H:] + smooth[H:, H:].T)) > -1e-6)
+
+
+def test_first_clip_steps_samples_only_the_first_clip_at_its_count(net):
+    """``first_clip_steps``: a scene's first clip (and the environment's bank) is drawn as with that
+    many DDIM steps; the clips after it keep the sampler's."""
+    import dataclasses
+
+    more = dataclasses.replace(CFG, first_clip_steps=5)
+    as_five = dataclasses.replace(CFG, sampler=dataclasses.replace(CFG.sampler, num_steps=5))
+    key = jax.random.PRNGKey(3)
+    _, first_more = start_fn()(net, key, 8, more)
+    _, first_five = start_fn()(net, key, 8, as_five)
+    _, first_plain = start_fn()(net, key, 8, CFG)
+    np.testing.assert_allclose(first_more.positions, first_five.positions, atol=1e-5)
+    assert not np.allclose(first_more.positions, first_plain.positions, atol=1e-3)  # the count mattered
+    assert more.first_clip_sampler.num_steps == 5 and CFG.first_clip_sampler is CFG.sampler
+    assert more.sampler == CFG.sampler  # later clips: the sampler's own steps
+    from mcia.interaction import env as E
+    bank_more = E.generate_bank(net, key, 2, more)
+    np.testing.assert_allclose(bank_more, E.generate_bank(net, key, 2, as_five), atol=1e-5)
+    with pytest.raises(ValueError, match="first_clip_steps must be >= 0"):
+        dataclasses.replace(CFG, first_clip_steps=-1)

@@ -491,7 +491,7 @@ def generate_bank(net: Net, key: jax.Array, size: int, config: SpaceConfig) -> j
 
     @jax.jit
     def draw(net, keys):
-        x0 = jax.vmap(lambda k: smp.sample(net.denoise, k, zeros, mask, config.sampler, net.motion_type,
+        x0 = jax.vmap(lambda k: smp.sample(net.denoise, k, zeros, mask, config.first_clip_sampler, net.motion_type,
                                            schedule=net.schedule, null_motion_type=net.null_type, stats=net.stats))(keys)
         return rep.denormalize(x0, net.stats)
 

@@ -15,6 +15,7 @@ survives re-forming; :func:`unit_recent` reads it as each unit's recent re-group
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -464,7 +465,8 @@ def start_scene(net: Net, key: jax.Array, characters: int, config: SpaceConfig, 
     yaw, origin = placement_frames(characters, scene.real.shape[0], spacing, facing, k_place)
     actions = unit_actions(scene.partner, scene.units)  # everyone starts with the partner placed beside
     frames = first_clip_frames(yaw, origin, scene.units, actions)
-    scene, new, raw = scene_clip(net, k_gen, scene, actions, config, frames=frames)
+    first_config = dataclasses.replace(config, sampler=config.first_clip_sampler)  # maybe more steps
+    scene, new, raw = scene_clip(net, k_gen, scene, actions, first_config, frames=frames)
     first = SceneClips(rep.features_to_positions(new)[None], scene.partner[None], actions[None],
                        rep.features_to_positions(raw)[None], clip_rotations(new)[None])
     return scene, first

@@ -57,6 +57,10 @@ class SpaceConfig:
     # sampler.align_to_observed). Off: decoded from their velocities (SamplerConfig.decode), clips
     # continue their prefix; blending hid the position channel's 0.1 m seam jump (docs/DECISIONS.md).
     seam_blend: int = 0
+    # DDIM steps of a scene's first clip, drawn with nothing observed (scene.start_scene and the
+    # environment's first-clip bank), where few steps lose most pose detail; 0 = sampler.num_steps.
+    # 20 (then 4 a clip) halved the scenes' FID_g excess at N = 16, once per scene (docs/DECISIONS.md)
+    first_clip_steps: int = 0
 
     def __post_init__(self):
         if self.order not in ("sequential", "parallel"):
@@ -67,10 +71,19 @@ class SpaceConfig:
             raise ValueError(f"SpaceConfig: observed and new frames must be >= 1, got {self.observed}, {self.new}")
         if self.seam_blend < 0:
             raise ValueError(f"SpaceConfig: seam_blend must be >= 0 frames, got {self.seam_blend}")
+        if self.first_clip_steps < 0:
+            raise ValueError(f"SpaceConfig: first_clip_steps must be >= 0 (0: the sampler's), got {self.first_clip_steps}")
 
     @property
     def window(self) -> int:
         return self.observed + self.new
+
+    @property
+    def first_clip_sampler(self) -> smp.SamplerConfig:
+        """The sampler of a scene's first clip (``first_clip_steps``, else the clips' own)."""
+        if not self.first_clip_steps or self.first_clip_steps == self.sampler.num_steps:
+            return self.sampler
+        return dataclasses.replace(self.sampler, num_steps=self.first_clip_steps)
 
 
 # The paper's configuration (groups one after another, every group slot computed, InterGen's

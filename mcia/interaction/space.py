@@ -81,7 +81,7 @@ class SpaceConfig:
     @property
     def first_clip_sampler(self) -> smp.SamplerConfig:
         """The sampler of a scene's first clip (``first_clip_steps``, else the clips' own)."""
-        if not self.first_clip_steps or self.first_clip_steps == self.sampler.num_steps:
+        if not self.first_clip_steps:
             return self.sampler
         return dataclasses.replace(self.sampler, num_steps=self.first_clip_steps)
 

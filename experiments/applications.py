@@ -42,7 +42,7 @@ from mcia.evaluation import reference as REF
 from mcia.evaluation.methods import fmt, policy_for, run_method, space_for
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
-from mcia.interaction.space import SpaceConfig
+from mcia.interaction.space import SpaceConfig, warn_student_grid
 
 DEFAULT_FIGHTING_MODEL = Path(pretrained.DEFAULT_MODEL_PATH).parents[1] / "fighting" / "model.msgpack"
 ROWS = ("adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting")
@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     model = pretrained.load_model(config.model)
+    warn_student_grid(model, config.space, config.model)
     net = model.net()
     ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)
     data_jerk, fid_ref = float(ref["data_mean_jerk"]), REF.feature_stats(ref)

@@ -51,7 +51,7 @@ from mcia.evaluation import stats as ST
 from mcia.evaluation.methods import METHODS, PAPER_TABLE1, Method, fmt, policy_for, run_method
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
-from mcia.interaction.space import PAPER_SPACE, SpaceConfig
+from mcia.interaction.space import PAPER_SPACE, SpaceConfig, warn_student_grid
 
 
 SLUGS = {"InterGen": "intergen", "InterGen†": "intergen_dagger", "Ours": "ours",
@@ -236,7 +236,7 @@ def main(argv: list[str] | None = None) -> dict:
     sharding.maybe_initialize_distributed()  # before anything else touches the devices
     t_start = time.time()
     model = pretrained.load_model(config.model)
-    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model, config.space.sampler.timestep_spacing)
+    warn_student_grid(model, config.space, config.model)
     net = model.net()
     paper_net = pretrained.load_model(config.paper_model).net() if config.paper_model else net
     ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)

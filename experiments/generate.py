@@ -41,7 +41,7 @@ from mcia.data.skeleton import FPS
 from mcia.diffusion import pretrained
 from mcia.evaluation import scene_metrics as sm
 from mcia.interaction import scene as SC
-from mcia.interaction.space import SpaceConfig
+from mcia.interaction.space import SpaceConfig, warn_student_grid
 from mcia.planner import policy_by_name
 
 
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> dict:
     check_outputs(config)
     policy = policy_by_name(config.planner, config.matchings_only)
     model = pretrained.load_model(config.model)
-    pretrained.warn_step_mismatch(model, config.space.sampler.num_steps, config.model, config.space.sampler.timestep_spacing)
+    warn_student_grid(model, config.space, config.model)
     net = model.net()
     space = config.space
     t0 = time.time()

@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"pairs {data_info['test_pairs']}")
 
     sampler = config.sampler
-    pretrained.warn_step_mismatch(model, sampler.num_steps, model_path, sampler.timestep_spacing)
+    pretrained.warn_step_mismatch(model, sampler, model_path)
     n, h = config.samples, config.observed_frames
     key_uncond, key_inpaint = jax.random.split(jax.random.PRNGKey(config.seed))
     chosen = np.linspace(0, len(test) - 1, n).round().astype(int)  # spread over the held-out pairs

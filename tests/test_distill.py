@@ -14,7 +14,7 @@ from mcia import checkpoint
 from mcia import representation as rep
 from mcia.diffusion import distill
 from mcia.diffusion.denoiser import DenoiserApply, DenoiserConfig
-from mcia.diffusion.sampler import inpaint
+from mcia.diffusion.sampler import SamplerConfig, inpaint
 from mcia.diffusion.schedule import cosine_schedule, ddim_step, ddim_timesteps
 from mcia.diffusion.train import train
 from denoiser_helpers import random_denoiser_params
@@ -149,13 +149,24 @@ def test_a_student_sampled_off_its_grid_is_warned(capsys):
                                     {"train_config": {"distill_from": "teacher.msgpack", "distill_steps": 4}})
     plain = pretrained.make_model(config, params, stats, ("salsa",), {"train_config": {"distill_from": ""}})
     assert pretrained.distilled_steps(student) == 4 and pretrained.distilled_steps(plain) is None
-    assert not pretrained.warn_step_mismatch(student, 4) and not pretrained.warn_step_mismatch(plain, 20)
-    assert pretrained.warn_step_mismatch(student, 20, "s.msgpack")
-    assert pretrained.warn_step_mismatch(student, 4, "s.msgpack", "trailing")  # the right count on another grid
-    assert not pretrained.warn_step_mismatch(plain, 4, "m.msgpack", "trailing")  # a plain model takes any grid
+    four, twenty = SamplerConfig(num_steps=4), SamplerConfig(num_steps=20)
+    four_trailing = SamplerConfig(num_steps=4, timestep_spacing="trailing")
+    assert not pretrained.warn_step_mismatch(student, four) and not pretrained.warn_step_mismatch(plain, twenty)
+    assert pretrained.warn_step_mismatch(student, twenty, "s.msgpack")
+    assert pretrained.warn_step_mismatch(student, four_trailing, "s.msgpack")  # the right count on another grid
+    assert not pretrained.warn_step_mismatch(plain, four_trailing, "m.msgpack")  # a plain model takes any grid
     out = capsys.readouterr().out
     assert "distilled for 4 linspace DDIM steps, sampled here at 20 linspace" in out
     assert "sampled here at 4 trailing" in out
+    # A scene space: its clips and its first clip (first_clip_steps) are checked each.
+    from mcia.interaction.space import SpaceConfig, warn_student_grid
+
+    assert not warn_student_grid(student, SpaceConfig(sampler=four, first_clip_steps=0))
+    assert not warn_student_grid(plain, SpaceConfig())
+    assert warn_student_grid(student, SpaceConfig(sampler=four, first_clip_steps=20), "s.msgpack")
+    out = capsys.readouterr().out
+    assert "a scene's first clip sampled here at 20 linspace (--first-clip-steps 4 is" in out
+    assert "its clips sampled" not in out
 
 
 def test_versus_paper_header_names_a_student_and_its_teacher():

@@ -820,16 +820,18 @@ def test_first_clip_steps_samples_only_the_first_clip_at_its_count(net):
     many DDIM steps; the clips after it keep the sampler's."""
     import dataclasses
 
+    plain = dataclasses.replace(CFG, first_clip_steps=0)  # 0: the sampler's own count
     more = dataclasses.replace(CFG, first_clip_steps=5)
-    as_five = dataclasses.replace(CFG, sampler=dataclasses.replace(CFG.sampler, num_steps=5))
+    as_five = dataclasses.replace(plain, sampler=dataclasses.replace(CFG.sampler, num_steps=5))
     key = jax.random.PRNGKey(3)
     _, first_more = start_fn()(net, key, 8, more)
     _, first_five = start_fn()(net, key, 8, as_five)
-    _, first_plain = start_fn()(net, key, 8, CFG)
+    _, first_plain = start_fn()(net, key, 8, plain)
     np.testing.assert_allclose(first_more.positions, first_five.positions, atol=1e-5)
     assert not np.allclose(first_more.positions, first_plain.positions, atol=1e-3)  # the count mattered
-    assert more.first_clip_sampler.num_steps == 5 and CFG.first_clip_sampler is CFG.sampler
-    assert more.sampler == CFG.sampler  # later clips: the sampler's own steps
+    assert more.first_clip_sampler.num_steps == 5 and plain.first_clip_sampler is plain.sampler
+    assert more.sampler == plain.sampler  # later clips: the sampler's own steps
+    assert CFG.first_clip_sampler.num_steps == S.SpaceConfig().first_clip_steps != CFG.sampler.num_steps
     from mcia.interaction import env as E
     bank_more = E.generate_bank(net, key, 2, more)
     np.testing.assert_allclose(bank_more, E.generate_bank(net, key, 2, as_five), atol=1e-5)

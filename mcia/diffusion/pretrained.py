@@ -170,16 +170,19 @@ def distilled_steps(model: TwoCharacterModel) -> int | None:
     return int(train_config["distill_steps"]) if train_config.get("distill_from") else None
 
 
-def warn_step_mismatch(model: TwoCharacterModel, num_steps: int, where: str | Path = "model",
-                       spacing: str = "linspace") -> bool:
+def warn_step_mismatch(model: TwoCharacterModel, sampler: SamplerConfig, where: str | Path = "model",
+                       what: str = "sampled", hint: str = "") -> bool:
     """Print a warning (and return True) when a distilled student is sampled on another grid than
-    it was distilled for (another step count, or a ``spacing`` other than the "linspace" grid of
-    ``distill.student_grid``): each of its steps jumps the teacher's several, so its grid is fixed."""
+    it was distilled for (another ``sampler.num_steps``, or a ``timestep_spacing`` other than the
+    "linspace" grid of ``distill.student_grid``): each of its steps jumps the teacher's several, so
+    its grid is fixed. ``what`` names the use ("sampled", "its first clips sampled"); ``hint`` the
+    flags that would match (default: ``--ddim-steps S --ddim-spacing linspace``)."""
     steps = distilled_steps(model)
-    if steps is None or (steps == num_steps and spacing == "linspace"):
+    if steps is None or (steps == sampler.num_steps and sampler.timestep_spacing == "linspace"):
         return False
-    print(f"warning: {where} is a student distilled for {steps} linspace DDIM steps, sampled here at {num_steps} "
-          f"{spacing} (--ddim-steps {steps} --ddim-spacing linspace is what it was trained for)", flush=True)
+    hint = hint or f"--ddim-steps {steps} --ddim-spacing linspace"
+    print(f"warning: {where} is a student distilled for {steps} linspace DDIM steps, {what} here at "
+          f"{sampler.num_steps} {sampler.timestep_spacing} ({hint} is what it was trained for)", flush=True)
     return True
 
 

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from mcia import representation as rep
 from mcia import sharding
 from mcia.data.skeleton import PELVIS
+from mcia.diffusion import pretrained
 from mcia.diffusion import sampler as smp
 from mcia.diffusion.net import Net
 from mcia.interaction import groups as G
@@ -59,8 +60,9 @@ class SpaceConfig:
     seam_blend: int = 0
     # DDIM steps of a scene's first clip, drawn with nothing observed (scene.start_scene and the
     # environment's first-clip bank), where few steps lose most pose detail; 0 = sampler.num_steps.
-    # 20 (then 4 a clip) halved the scenes' FID_g excess at N = 16, once per scene (docs/DECISIONS.md)
-    first_clip_steps: int = 0
+    # 20 (then 4 a clip) halved the scenes' FID_g excess at N = 16 and levelled the close share
+    # against the paper's configuration, for one 20-step clip per scene (docs/DECISIONS.md)
+    first_clip_steps: int = 20
 
     def __post_init__(self):
         if self.order not in ("sequential", "parallel"):
@@ -84,6 +86,16 @@ class SpaceConfig:
         if not self.first_clip_steps:
             return self.sampler
         return dataclasses.replace(self.sampler, num_steps=self.first_clip_steps)
+
+
+def warn_student_grid(model: pretrained.TwoCharacterModel, space: SpaceConfig, where: str = "model") -> bool:
+    """Warn (True) where a distilled student would sample a scene's clips or its first clip on
+    another grid than it was distilled for (``pretrained.warn_step_mismatch``)."""
+    clips = pretrained.warn_step_mismatch(model, space.sampler, where, "its clips sampled")
+    first = space.first_clip_sampler != space.sampler and pretrained.warn_step_mismatch(
+        model, space.first_clip_sampler, where, "a scene's first clip sampled",
+        f"--first-clip-steps {pretrained.distilled_steps(model)}")
+    return bool(clips or first)
 
 
 # The paper's configuration (groups one after another, every group slot computed, InterGen's

@@ -98,7 +98,7 @@ def test_mode_count():
 # ----------------------------------------------------------------------------- batched == loop
 
 H, NEW = 4, 6
-CFG = S.SpaceConfig(observed=H, new=NEW, guidance=GuidanceConfig(guidance_scale=5.0, acc_weight=0.0), seam_blend=NEW,
+CFG = S.SpaceConfig(observed=H, new=NEW, first_clip_steps=0, guidance=GuidanceConfig(guidance_scale=5.0, acc_weight=0.0), seam_blend=NEW,
                     sampler=SamplerConfig(num_steps=2))
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
 

@@ -31,7 +31,7 @@ def scene_dir(tmp_path_factory):
     model = pretrained.save_model_file(
         tmp / "tiny.msgpack", pretrained.make_model(TINY, random_denoiser_params(TINY, 40, 0), STATS01, ("salsa",)))
     out = tmp / "scene"
-    generate.main(["--characters", "4", "--clips", "2", "--ddim-steps", "1", "--planner", "random", "--model",
+    generate.main(["--characters", "4", "--clips", "2", "--ddim-steps", "1", "--first-clip-steps", "0", "--planner", "random", "--model",
                    str(model), "--out", str(out), "--video", "none"])
     return out
 

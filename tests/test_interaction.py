@@ -41,7 +41,7 @@ W = H + NEW
 # Guidance strong enough to dominate the random tiny model's output.
 # A 6-frame clip: the rigid step reaches its full size 2 frames after the seam. Positions as
 # predicted: the random tiny model's velocities (unit stats) are metres per frame of noise.
-CFG = S.SpaceConfig(observed=H, new=NEW, seam_blend=NEW, sampler=SamplerConfig(num_steps=2, decode="positions"),
+CFG = S.SpaceConfig(observed=H, new=NEW, seam_blend=NEW, first_clip_steps=0, sampler=SamplerConfig(num_steps=2, decode="positions"),
                     guidance=GD.GuidanceConfig(guidance_scale=20.0, acc_weight=0.0, guidance_ramp=2))
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)
 NO_EXTERNAL = GD.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
@@ -793,7 +793,7 @@ def test_generate_writes_real_characters_only(tmp_path, capsys):
     model_path = pretrained.save_model_file(
         tmp_path / "tiny.msgpack", pretrained.make_model(config, random_params(config), STATS01, ("salsa",)))
     out = tmp_path / "scene"
-    generate.main(["--characters", "3", "--clips", "1", "--ddim-steps", "1", "--model", str(model_path),
+    generate.main(["--characters", "3", "--clips", "1", "--ddim-steps", "1", "--first-clip-steps", "0", "--model", str(model_path),
                    "--out", str(out)])
     metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert metrics["characters"] == 3 and metrics["frames"] == 30
@@ -831,7 +831,6 @@ def test_first_clip_steps_samples_only_the_first_clip_at_its_count(net):
     assert not np.allclose(first_more.positions, first_plain.positions, atol=1e-3)  # the count mattered
     assert more.first_clip_sampler.num_steps == 5 and plain.first_clip_sampler is plain.sampler
     assert more.sampler == plain.sampler  # later clips: the sampler's own steps
-    assert CFG.first_clip_sampler.num_steps == S.SpaceConfig().first_clip_steps != CFG.sampler.num_steps
     from mcia.interaction import env as E
     bank_more = E.generate_bank(net, key, 2, more)
     np.testing.assert_allclose(bank_more, E.generate_bank(net, key, 2, as_five), atol=1e-5)

@@ -41,7 +41,7 @@ RUN_TIMEOUT_S = 900
 TRAINING_BAR = re.compile(r"(^|\r)ppo:\s+\d+%", re.M)  # experiments.ppo's progress bar (tqdm), once training starts
 KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this after a process is killed
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
-              "--eval-episodes", "2", "--ddim-steps", "1", "--bank-size", "2", "--episode-clips", "2",
+              "--eval-episodes", "2", "--ddim-steps", "1", "--first-clip-steps", "0", "--bank-size", "2", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16", "--layers", "1", "--observed", "4", "--new", "6", "--seam-blend", "6",
               "--order", "parallel", "--no-anneal-lr",  # no schedule: --num-updates does not change the program
               "--actions", "all"]  # every planner parameter matters (see test_sharding's PPO check)
@@ -436,7 +436,7 @@ def _worker(model_path: str, out: str, written_dir: str, result_path: str) -> No
     model = pretrained.load_model(model_path)
     net = model.net()
     mesh = sharding.make_mesh()
-    cfg = S.SpaceConfig(observed=4, new=6, seam_blend=6, order="parallel", sampler=SamplerConfig(num_steps=1))
+    cfg = S.SpaceConfig(observed=4, new=6, seam_blend=6, order="parallel", first_clip_steps=0, sampler=SamplerConfig(num_steps=1))
     # (b) a scene of 8 characters (2 planning units, one per device): two clips, random re-groupings.
     scene, _ = jax.jit(SC.start_scene, static_argnums=(2, 3))(net, jax.random.PRNGKey(0), 8, cfg)
     roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 2, SC.random_policy, cfg, mesh=mesh))

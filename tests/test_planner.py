@@ -40,7 +40,7 @@ from mcia.planner import load_planner, load_policy, network as N, planner_action
 
 H, NEW = 4, 6
 W = H + NEW
-CFG = S.SpaceConfig(observed=H, new=NEW, sampler=SamplerConfig(num_steps=2))
+CFG = S.SpaceConfig(observed=H, new=NEW, first_clip_steps=0, sampler=SamplerConfig(num_steps=2))
 # max_frames 40 so that the same parameters also serve experiments.ppo's 10 + 30 frame windows.
 TINY = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=40, num_motion_types=1, dropout=0.0)
 STATS01 = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
@@ -514,7 +514,7 @@ def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained,
 
 
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
-              "--eval-episodes", "4", "--ddim-steps", "1", "--bank-size", "4", "--episode-clips", "2",
+              "--eval-episodes", "4", "--ddim-steps", "1", "--first-clip-steps", "0", "--bank-size", "4", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16"]
 
 

@@ -107,7 +107,7 @@ def test_scaling_benchmark_worker_gets_the_same_settings():
     from benchmarks import scaling
     from mcia.cli import parse_config
 
-    space = scaling.SpaceConfig(order="parallel", sampler=scaling.SamplerConfig(num_steps=1))
+    space = scaling.SpaceConfig(order="parallel", first_clip_steps=0, sampler=scaling.SamplerConfig(num_steps=1))
     config = scaling.ScalingConfig(devices=(1, 2), tiny=True, envs=4, space=space)
     argv = scaling._worker_argv(config, 2)
     assert argv[1:3] == ["-m", "benchmarks.scaling"]
@@ -227,7 +227,7 @@ def _forced_checks() -> dict:
     from mcia.planner import ppo
 
     h, new = 4, 6
-    cfg = S.SpaceConfig(observed=h, new=new, sampler=SamplerConfig(num_steps=2))
+    cfg = S.SpaceConfig(observed=h, new=new, first_clip_steps=0, sampler=SamplerConfig(num_steps=2))
     tiny = DenoiserConfig(width=32, blocks=1, heads=2, ffn=64, max_frames=16, num_motion_types=1, dropout=0.0)
     stats = rep.NormStats(np.zeros(rep.FEATURE_DIM, np.float32), np.ones(rep.FEATURE_DIM, np.float32))
     module = InteractionDenoiser(tiny)
@@ -327,7 +327,7 @@ def _forced_checks() -> dict:
     # (d) the batched evaluation (experiments.evaluate): 4 seeds of 8-character episodes.
     from mcia.evaluation import episodes as EV
 
-    eval_cfg = S.SpaceConfig(observed=h, new=new, seam_blend=new, sampler=SamplerConfig(num_steps=2))
+    eval_cfg = S.SpaceConfig(observed=h, new=new, seam_blend=new, first_clip_steps=0, sampler=SamplerConfig(num_steps=2))
     seeds = jax.random.split(jax.random.PRNGKey(7), 4)
     evals = [EV.make_evaluator(8, 2, SC.random_policy, eval_cfg, half=2, mesh=m) for m in (None, mesh)]
     plain_m, sharded_m = evals[0](net, seeds), evals[1](net, seeds)

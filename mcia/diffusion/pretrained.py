@@ -175,7 +175,7 @@ def warn_step_mismatch(model: TwoCharacterModel, sampler: SamplerConfig, where: 
     """Print a warning (and return True) when a distilled student is sampled on another grid than
     it was distilled for (another ``sampler.num_steps``, or a ``timestep_spacing`` other than the
     "linspace" grid of ``distill.student_grid``): each of its steps jumps the teacher's several, so
-    its grid is fixed. ``what`` names the use ("sampled", "its first clips sampled"); ``hint`` the
+    its grid is fixed. ``what`` names the use ("sampled", "a scene's first clip sampled"); ``hint`` the
     flags that would match (default: ``--ddim-steps S --ddim-spacing linspace``)."""
     steps = distilled_steps(model)
     if steps is None or (steps == sampler.num_steps and sampler.timestep_spacing == "linspace"):

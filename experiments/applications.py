@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{name:18s} N={r['characters']:3d}: TS {r['TS']:.4f} AUJ {r['AUJ']:.3f} HD {r['HD']:.3f} ± "
                   f"{r['HD_std']:.3f} close {100 * r['non_partner_close_share']:.3f} % ({time.time() - t0:.0f} s)",
                   flush=True)
-    notes = [f"Seeds {config.seeds}, {config.clips} clips an episode, {config.space.sampler.num_steps} DDIM steps, the learned "
+    notes = [f"Seeds {config.seeds}, {config.clips} clips an episode, {config.space.steps_label}, the learned "
              f"planner (`{config.planner}`); dance rows against the salsa data's mean jerk {data_jerk:.4f}. "
              f"adding_characters: {config.start_characters} characters at the start, a pair joins after every clip up "
              f"to {config.max_characters} (metrics over the frames each character is in the scene). Columns as in "

@@ -188,7 +188,7 @@ def versus_paper_entries(method: str, n: int, ours, paper, fid_reference: dict) 
 def versus_paper_markdown(entries: list[dict], space: SpaceConfig, model: str, paper_model: str) -> list[str]:
     short = lambda path: "/".join(Path(path).parts[-2:])  # noqa: E731  e.g. salsa/model.msgpack
     models = f" (model `{short(model)}` against `{short(paper_model)}`)" if paper_model else ""
-    lines = ["", f"## This space ({space.order} order, {space.layout} layout, {space.sampler.num_steps} DDIM steps) "
+    lines = ["", f"## This space ({space.order} order, {space.layout} layout, {space.steps_label}) "
              f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.sampler.num_steps} steps)"
              f"{models}",
              "", "Difference = this space − the paper's, on the same seeds (lower is better for every statistic).", "",
@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> dict:
                       f" ({run_s:.1f} s run)", flush=True)
     claims = [c for n in config.characters for c in claim_entries(results, n, fid_reference)]
     notes = [f"Seeds {config.seeds} (the same keys for every method), {config.clips} clips an episode "
-             f"({config.clips - 1} transitions per character), {config.space.sampler.num_steps} DDIM steps"
+             f"({config.clips - 1} transitions per character), {config.space.steps_label}"
              f"{'' if config.space.guidance.enabled else ', cross-group guidance off for every method (--no-guidance)'}, model "
              f"`{Path(config.model).name}`. In brackets: the paper's Table 1 (one number per method, size not stated).",
              "",

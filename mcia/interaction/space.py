@@ -81,6 +81,12 @@ class SpaceConfig:
         return self.observed + self.new
 
     @property
+    def steps_label(self) -> str:
+        """The DDIM step counts for a table's notes: "4 DDIM steps (a scene's first clip 20)"."""
+        first = self.first_clip_sampler.num_steps
+        return f"{self.sampler.num_steps} DDIM steps" + (f" (a scene's first clip {first})" if first != self.sampler.num_steps else "")
+
+    @property
     def first_clip_sampler(self) -> smp.SamplerConfig:
         """The sampler of a scene's first clip (``first_clip_steps``, else the clips' own)."""
         if not self.first_clip_steps:

@@ -76,6 +76,8 @@ class EvaluateConfig:
     spacing: float = SC.PAIR_SPACING  # metres between neighbouring pairs at the start
     # when units re-form, dancers who met count as this many metres farther apart (0: distance alone)
     met_penalty_m: float = SC.MET_PENALTY_M
+    # a unit whose dancers stand farther apart than this (m) keeps its grouping, every method (0: no limit)
+    reach_m: float = SC.REACH_M
     seed: int = 0  # PRNG seed of the episodes (the same keys for every method)
     devices: int = sharding.devices_field()  # devices the seeds are split over (0 = all available)
     versus_paper: bool = False  # also run in space.PAPER_SPACE and compare every quality statistic, paired
@@ -91,6 +93,7 @@ class EvaluateConfig:
             raise ValueError(f"--seeds >= 2, --clips >= 2 and --characters >= 2 needed, got "
                              f"{self.seeds}, {self.clips}, {self.characters}")
         SC.check_met_penalty_m(self.met_penalty_m, "--met-penalty-m")
+        SC.check_reach_m(self.reach_m, "--reach-m")
 
 
 def paper_cell(method: str, key: str) -> str:
@@ -255,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict:
             keep = n == n_plot and method in ("Ours", "InterGen†")
             metrics, episodes, compile_s, run_s = run_method(net, method, n, config.clips, config.space, config.spacing,
                                                              policy, keys, mesh, keep, radii=ref["bone_radii"],
-                                                             met_penalty_m=config.met_penalty_m)
+                                                             met_penalty_m=config.met_penalty_m, reach_m=config.reach_m)
             row = {"method": method, "characters": n, **EV.summarize(metrics, data_jerk, fid_reference),
                    "paper": PAPER_TABLE1.get(method)}
             rows.append(row)
@@ -276,7 +279,7 @@ def main(argv: list[str] | None = None) -> dict:
             if config.versus_paper:
                 paper, _, compile_s, run_s = run_method(paper_net, method, n, config.clips, PAPER_SPACE, config.spacing,
                                                         policy, keys, mesh, False, radii=ref["bone_radii"],
-                                                        met_penalty_m=config.met_penalty_m)
+                                                        met_penalty_m=config.met_penalty_m, reach_m=config.reach_m)
                 rows.append({"method": method, "characters": n, "space": "paper",
                              **EV.summarize(paper, data_jerk, fid_reference)})
                 timing.setdefault(f"{method} (paper configuration)", {})[str(n)] = round(run_s / config.seeds, 3)
@@ -287,7 +290,8 @@ def main(argv: list[str] | None = None) -> dict:
                       f" ({run_s:.1f} s run)", flush=True)
     claims = [c for n in config.characters for c in claim_entries(results, n, fid_reference)]
     notes = [f"Seeds {config.seeds} (the same keys for every method), {config.clips} clips an episode "
-             f"({config.clips - 1} transitions per character), {config.space.steps_label}"
+             f"({config.clips - 1} transitions per character), {config.space.steps_label}, "
+             f"{'no reach limit' if config.reach_m <= 0 else f'a unit farther apart than {config.reach_m:g} m keeps its grouping'}"
              f"{'' if config.space.guidance.enabled else ', cross-group guidance off for every method (--no-guidance)'}, model "
              f"`{Path(config.model).name}`. In brackets: the paper's Table 1 (one number per method, size not stated).",
              "",

@@ -60,6 +60,8 @@ class GenerateConfig:
     # when re-forming, dancers who met in their last clips count as this many metres farther apart
     # (0: distance alone, the paper's greedy strategy; > 0 mixes the crowd: see scene.form_units)
     met_penalty_m: float = SC.MET_PENALTY_M
+    # a unit whose dancers stand farther apart than this (m) keeps its grouping (0: no limit)
+    reach_m: float = SC.REACH_M
     space: SpaceConfig = SpaceConfig()
     video: Literal["gif", "mp4", "none"] = "gif"  # animation format (none: no animation)
     bvh: bool = True  # one BVH file per character
@@ -72,6 +74,7 @@ class GenerateConfig:
         if self.reform_every < 0:
             raise ValueError(f"--reform-every must be at least 0 (0: never), got {self.reform_every}")
         SC.check_met_penalty_m(self.met_penalty_m, "--met-penalty-m")
+        SC.check_reach_m(self.reach_m, "--reach-m")
 
 
 def check_outputs(config: GenerateConfig) -> None:
@@ -118,7 +121,8 @@ def main(argv: list[str] | None = None) -> dict:
         roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, config.clips - 1, policy, space,
                                                   progress=lambda i: bar.update(1),
                                                   reform_every=config.reform_every,
-                                                  met_penalty_m=config.met_penalty_m))
+                                                  met_penalty_m=config.met_penalty_m,
+                                                  reach_m=config.reach_m))
         t_compile = time.time()
         roll = roll.lower(net, k_roll, scene).compile()
         compile_seconds = time.time() - t_compile

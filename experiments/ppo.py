@@ -217,7 +217,7 @@ def save_planner(runner, env_params, config: MainConfig, model, out: Path) -> No
     planner_meta = {"kind": "planner", "planner": {"hidden": config.ppo.hidden, "layers": config.ppo.layers},
                     "smooth_sigma2": float(env_params.smooth_sigma2),
                     "episode_clips": config.env.episode_clips, "novelty_window": config.env.novelty_window,
-                    "actions": config.env.actions, "config": dataclasses.asdict(config),
+                    "actions": config.env.actions, "reach_m": config.env.reach_m, "config": dataclasses.asdict(config),
                     "model_step": model.meta.get("step")}
     host_params = sharding.to_host(runner.train_state.params)
     if sharding.is_main_process():

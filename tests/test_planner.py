@@ -515,7 +515,8 @@ def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained,
 
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "4", "--ddim-steps", "1", "--first-clip-steps", "0", "--bank-size", "4", "--episode-clips", "2",
-              "--chunk", "1", "--hidden", "16"]
+              "--chunk", "1", "--hidden", "16",
+              "--reach-m", "0"]  # the tiny random model's dancers wander metres apart: no unit would re-group
 
 
 def _run_main(argv: list[str]) -> tuple[dict, str]:
@@ -579,7 +580,7 @@ def test_ppo_main_outputs(ppo_run):
     out = ppo_run["out"]
     raw, meta = checkpoint.load(ppo_run["planner"])
     assert meta["kind"] == "planner" and meta["planner"] == {"hidden": 16, "layers": ppo.PPOConfig().layers}
-    assert meta["episode_clips"] == 2 and "params" in raw
+    assert meta["episode_clips"] == 2 and meta["reach_m"] == 0.0 and "params" in raw
     network, params, _ = load_planner(ppo_run["planner"])
     assert network.config.hidden == 16 and jax.tree_util.tree_leaves(params)
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -644,8 +645,10 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
 # =========================================================================== the scene world
 
 
+# The tests by hand are of eqs. 13-15, with every swap carried out (no reach limit: the random tiny
+# model's dancers can wander metres apart within a clip).
 SCENE_ENV = E.EnvConfig(space=CFG, episode_clips=2, novelty_window=3, scene_characters=6, spacing=2.0,
-                         **E.PAPER_REWARD)  # the tests by hand are of eqs. 13-15
+                         reach_m=0.0, **E.PAPER_REWARD)
 
 
 @pytest.fixture(scope="module")
@@ -709,6 +712,43 @@ def test_scene_env_step_rewards_every_unit_on_its_raw_clip(scene_setup):
     obs2, state2, _, done2, _ = step(jax.random.PRNGKey(6), stepped, jnp.array([0, 0]), params)
     assert bool(done2) and int(state2.scene.clip) == 0 and float(state2.episode_return) == 0.0
     np.testing.assert_array_equal(obs2.progress, [0.0, 0.0])
+
+
+def test_scene_env_unit_out_of_reach_keeps_its_grouping(scene_setup):
+    """With a reach limit between the two units' spreads, the wider unit's observation allows only
+    its current grouping, and a step keeps that grouping whatever the action (the transitions
+    and partners say so); with no limit the same swap is carried out."""
+    _, params, reset, _ = scene_setup
+    _, state = reset(KEY, params)
+    scene = state.scene
+    spread = np.asarray(SC.unit_spread(scene))
+    far = int(np.argmax(spread))
+    assert spread[far] - spread[1 - far] > 0.3, spread
+    reach = float(spread.mean())
+    swap = jnp.array([1, 1], jnp.int32)  # the matching (0,2), (1,3)
+    current = np.asarray(SC.unit_actions(scene.partner, scene.units))
+    assert (current != 1).all()
+    results = {}
+    for limit in (reach, 0.0):
+        env = E.SceneEnv(dataclasses.replace(SCENE_ENV, reach_m=limit))
+        obs, state = jax.jit(env.reset)(KEY, params)
+        if limit > 0:
+            np.testing.assert_array_equal(obs.allowed[far], np.eye(G.NUM_ACTIONS)[current[far]])
+            near = G.allowed_actions(SCENE_ENV.actions, scene.real[scene.units[1 - far]])
+            np.testing.assert_array_equal(obs.allowed[1 - far], near)
+        else:
+            np.testing.assert_array_equal(obs.allowed[far], G.allowed_actions(SCENE_ENV.actions, scene.real[scene.units[far]]))
+        results[limit] = jax.jit(env.step)(jax.random.PRNGKey(5), state, swap, params)
+    want = np.where(np.arange(2) == far, current, 1)
+    for limit, acted in ((reach, want), (0.0, np.ones(2, np.int32))):
+        stepped, info = results[limit][1], results[limit][4]
+        chosen, real = np.asarray(SC.apply_actions(scene.partner, scene.units, jnp.asarray(acted))), np.asarray(scene.real) > 0
+        np.testing.assert_array_equal(stepped.scene.partner,
+                                      [int(p) if real[c] and p >= 0 and real[p] else -1 for c, p in enumerate(chosen)])
+        np.testing.assert_array_equal(info["transitions"], G.transitions(jnp.asarray(current), jnp.asarray(acted)))
+        np.testing.assert_array_equal(info["actions"], acted)  # what ppo.evaluate reports
+    with pytest.raises(ValueError, match="reach_m must be >= 0"):
+        E.EnvConfig(reach_m=-1.0)
 
 
 def test_ppo_trains_every_unit_of_a_scene(scene_setup):

@@ -36,8 +36,9 @@ def net():
 
 
 @functools.lru_cache(maxsize=None)
-def rollout_fn(clips: int, reform_every: int):
-    return jax.jit(lambda n, k, s: SC.rollout(n, k, s, clips, SC.random_policy, FAST, reform_every=reform_every))
+def rollout_fn(clips: int, reform_every: int, reach_m: float = SC.REACH_M):
+    return jax.jit(lambda n, k, s: SC.rollout(n, k, s, clips, SC.random_policy, FAST, reform_every=reform_every,
+                                              reach_m=reach_m))
 
 
 form = jax.jit(SC.form_units, static_argnums=4)
@@ -189,3 +190,37 @@ def test_newcomer_pair_stays_together_in_its_first_clip(net):
     assert int(clips.partner[0, 4]) == 5 and int(clips.partner[0, 5]) == 4, "newcomers' first clip: together"
     np.testing.assert_array_equal(after.observed, [1] * 6 + [0] * 2)
     np.testing.assert_array_equal(SC.unit_recent(after)[1], [clips.actions[0, 1], action((0, 1)), -1])
+
+
+def test_a_unit_out_of_reach_keeps_its_grouping_hand_made(net):
+    """Unit 0: pairs (0,1), (2,3) at x 0 / 0.4 and 1.5 / 1.9, 1.9 m across. Unit 1: pairs (4,5),
+    (6,7) at x 10 / 10.4 and 15 / 15.4, but 7 is a filler: its real dancers span 10 .. 15, 5 m.
+    With the 4 m limit unit 1 keeps its grouping whatever the policy says, unit 0 does not; with
+    no limit (0) neither does; and a rollout carries the limit out for random re-grouping."""
+    xs = [0.0, 0.4, 1.5, 1.9, 10.0, 10.4, 15.0, 15.4]
+    real = [1, 1, 1, 1, 1, 1, 1, 0]
+    scene = hand_scene(xs, [1, 0, 3, 2, 5, 4, -1, -1], real, [[0, 1, 2, 3], [4, 5, 6, 7]])
+    # Pelvises stand where the hand placed them, up to the test body's offset (the same for all).
+    hips = world_hips(scene.window[:, -1:])[:, 0, 0]
+    np.testing.assert_allclose(SC.unit_spread(scene), [hips[3] - hips[0], hips[6] - hips[4]], atol=1e-5)
+    np.testing.assert_allclose(SC.unit_spread(scene), [1.9, 5.0], atol=1e-5)
+    np.testing.assert_array_equal(SC.out_of_reach(scene, 4.0), [False, True])
+    np.testing.assert_array_equal(SC.out_of_reach(scene, 6.0), [False, False])
+    np.testing.assert_array_equal(SC.out_of_reach(scene, 0.0), [False, False])
+    swap = jnp.full((2,), action((0, 2), (1, 3)), jnp.int32)
+    current = SC.unit_actions(scene.partner, scene.units)
+    assert int(current[1]) == action((0, 1)) != int(swap[1])
+    np.testing.assert_array_equal(jax.jit(SC.within_reach, static_argnums=2)(scene, swap, 4.0), [swap[0], current[1]])
+    np.testing.assert_array_equal(jax.jit(SC.within_reach, static_argnums=2)(scene, swap, 0.0), swap)
+    with pytest.raises(ValueError, match="reach_m must be >= 0"):
+        SC.rollout(net, jax.random.PRNGKey(0), scene, 1, SC.random_policy, FAST, reach_m=-1.0)
+    limited, free = [], []
+    for seed in range(6):
+        _, clips = rollout_fn(1, 0, 4.0)(net, jax.random.PRNGKey(seed), scene)
+        limited.append(np.asarray(clips.actions[0]))
+        _, clips = rollout_fn(1, 0, 0.0)(net, jax.random.PRNGKey(seed), scene)
+        free.append(np.asarray(clips.actions[0]))
+    limited, free = np.stack(limited), np.stack(free)
+    np.testing.assert_array_equal(limited[:, 1], int(current[1]))
+    np.testing.assert_array_equal(limited[:, 0], free[:, 0])  # unit 0 is within reach: the same draws
+    assert (free[:, 1] != int(current[1])).any(), "random re-grouping changes an unlimited unit"

@@ -236,22 +236,25 @@ class Episode(NamedTuple):
 
 def run_episode(net, key: jax.Array, characters: int, clips: int, policy, config: SpaceConfig,
                 capacity: int | None = None, spacing: float = SC.PAIR_SPACING, facing: str = "random",
-                mesh=None, met_penalty_m: float = SC.MET_PENALTY_M) -> Episode:
+                mesh=None, met_penalty_m: float = SC.MET_PENALTY_M, reach_m: float = SC.REACH_M) -> Episode:
     """One episode of ``clips`` clips (the first generated unobserved on the grid). Pure in
     ``key``; ``policy`` is ``(key, scene) -> actions [U]``; ``met_penalty_m``: how units re-form
-    (:func:`mcia.interaction.scene.form_units`)."""
+    (:func:`mcia.interaction.scene.form_units`); ``reach_m``: beyond it a unit keeps its grouping
+    (:func:`mcia.interaction.scene.out_of_reach`)."""
     if clips < 2:
         raise ValueError(f"an episode needs at least 2 clips (one transition), got {clips}")
     k_start, k_roll = jax.random.split(key)
     scene, first = SC.start_scene(net, k_start, characters, config, capacity, spacing, facing)
-    scene, rest = SC.rollout(net, k_roll, scene, clips - 1, policy, config, mesh=mesh, met_penalty_m=met_penalty_m)
+    scene, rest = SC.rollout(net, k_roll, scene, clips - 1, policy, config, mesh=mesh, met_penalty_m=met_penalty_m,
+                             reach_m=reach_m)
     both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b], axis=0), first, rest)
     return Episode(both.positions, both.partner, scene.real, both.raw_positions)
 
 
 def make_evaluator(characters: int, clips: int, policy, config: SpaceConfig, capacity: int | None = None,
                    spacing: float = SC.PAIR_SPACING, facing: str = "random", half: int = TS_HALF,
-                   keep_episodes: bool = False, mesh=None, radii=None, met_penalty_m: float = SC.MET_PENALTY_M):
+                   keep_episodes: bool = False, mesh=None, radii=None, met_penalty_m: float = SC.MET_PENALTY_M,
+                   reach_m: float = SC.REACH_M):
     """``evaluate(net, keys [K]) -> EpisodeMetrics`` with a leading ``[K]`` axis (and the
     episodes when ``keep_episodes``): one ``jit`` of ``vmap`` over seeds, metrics included.
     With a ``mesh`` the seed axis is split over its devices (K must be a multiple of the device
@@ -260,7 +263,7 @@ def make_evaluator(characters: int, clips: int, policy, config: SpaceConfig, cap
 
     def one(net, key):
         ep = run_episode(net, key, characters, clips, policy, config, capacity, spacing, facing,
-                         met_penalty_m=met_penalty_m)
+                         met_penalty_m=met_penalty_m, reach_m=reach_m)
         metrics = episode_metrics(ep.positions, ep.partner, ep.real, half, ep.raw_positions, radii)
         return (metrics, ep) if keep_episodes else metrics
 

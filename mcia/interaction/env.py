@@ -63,6 +63,9 @@ class EnvConfig:
     spacing: float = SC.PAIR_SPACING  # SceneEnv: metres between neighbouring pairs at reset (evaluation's grid)
     # SceneEnv: when units re-form, dancers who met count as this many metres farther apart (0: distance alone)
     met_penalty_m: float = SC.MET_PENALTY_M
+    # SceneEnv: a unit whose dancers stand farther apart than this (m) keeps its grouping, whatever
+    # the action (0: no limit); the planner sees only its current grouping allowed there
+    reach_m: float = SC.REACH_M
     pair_distance: float = 1.5  # InteractionEnv: metres between the two pairs' origins at reset
     bank_size: int = 32  # first-clip windows generated ahead of training
     # what the planner chooses from (groups.ACTION_SETS): "all" 10 re-groupings, the 3 "matchings",
@@ -93,6 +96,7 @@ class EnvConfig:
             raise ValueError(f"EnvConfig: div_tenure must be in 1 .. novelty_window ({self.novelty_window}: "
                              f"tenure is counted in the novelty memory), got {self.div_tenure}")
         SC.check_met_penalty_m(self.met_penalty_m, "EnvConfig: met_penalty_m")
+        SC.check_reach_m(self.reach_m, "EnvConfig: reach_m")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
         if self.actions not in G.ACTION_SETS:
@@ -365,7 +369,8 @@ class InteractionEnv:
         t = state.t + 1
         done = t >= self.config.episode_clips
         stepped = EnvState(clip.windows, action, recent, t, state.episode_return + r)
-        info = dict(parts, episode_return=stepped.episode_return, transitions=G.transitions(state.action, action))
+        info = dict(parts, episode_return=stepped.episode_return, transitions=G.transitions(state.action, action),
+                    actions=action)
         return observe(stepped, self.config.episode_clips, allowed=self.allowed), stepped, r, done, info
 
     def step(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
@@ -377,20 +382,23 @@ class InteractionEnv:
         return pick(obs_reset, obs_step), pick(fresh, stepped), r, done, info
 
 
-def scene_observations(scene: SC.Scene, episode_clips: int, action_set: str = "all") -> Observation:
+def scene_observations(scene: SC.Scene, episode_clips: int, action_set: str = "all",
+                       reach_m: float = SC.REACH_M) -> Observation:
     """Each unit's observation of a running scene, as :func:`observe` builds a unit's (episode
     progress from the scene's clip count; the novelty counts from its characters' memory,
-    :func:`SC.unit_recent`; the allowed actions of ``action_set`` from which members are real).
+    :func:`SC.unit_recent`; the allowed actions of ``action_set`` from which members are real, and
+    only the current grouping for a unit out of reach, :func:`SC.out_of_reach` with ``reach_m``).
     -> leading axis ``[U]``."""
     actions = SC.unit_actions(scene.partner, scene.units)
     windows = scene.window[scene.units]  # [U, 4, W, 262]
 
-    def one(window, action, recent, members):
+    def one(window, action, recent, members, far):
         met = met_matrix(members, scene.memory[members])
         allowed = G.allowed_actions(action_set, scene.real[members])
+        allowed = jnp.where(far, jax.nn.one_hot(action, G.NUM_ACTIONS, dtype=allowed.dtype), allowed)
         return observe(EnvState(window, action, recent, scene.clip, jnp.float32(0.0)), episode_clips, met, allowed)
 
-    return jax.vmap(one)(windows, actions, SC.unit_recent(scene), scene.units)
+    return jax.vmap(one)(windows, actions, SC.unit_recent(scene), scene.units, SC.out_of_reach(scene, reach_m))
 
 
 class SceneState(NamedTuple):
@@ -408,7 +416,9 @@ class SceneEnv(InteractionEnv):
     (:func:`SC.scene_clip`: the units guided away from each other's characters, as in a
     rollout) under ``actions [U]``, then re-forms the units (every ``SC.REFORM_EVERY`` clips, as
     :func:`SC.rollout` does) so that the next observation is of the units the next actions apply
-    to. Every unit is an agent of one shared policy: the observation has a leading ``[U]`` axis
+    to. A unit whose dancers stand farther apart than ``config.reach_m`` keeps its grouping
+    whatever its action (:func:`SC.within_reach`, as in a rollout), and its observation allows
+    only that. Every unit is an agent of one shared policy: the observation has a leading ``[U]`` axis
     (:func:`scene_observations`), the reward is per unit (:func:`reward` on the unit's raw clip,
     the motion as the model made it, with the unit's recent re-groupings from its characters'
     memory), ``done`` is the scene's. Because units are re-formed, unit ``u``'s next observation
@@ -444,7 +454,7 @@ class SceneEnv(InteractionEnv):
         scene = scene._replace(window=window, observed=scene.real,  # fillers stay unplaced (zero)
                                memory=SC.fresh_memory(scene.partner, c.novelty_window))
         scene = scene._replace(units=SC.scene_units(scene, c.met_penalty_m))
-        return scene_observations(scene, c.episode_clips, c.actions), SceneState(scene, jnp.float32(0.0))
+        return scene_observations(scene, c.episode_clips, c.actions, c.reach_m), SceneState(scene, jnp.float32(0.0))
 
     def step_env(self, key: jax.Array, state: SceneState, actions: jax.Array, params: EnvParams):
         """Every unit's next clip under ``actions [U]``. -> (obs ``[U]``-leading, state, reward
@@ -453,6 +463,7 @@ class SceneEnv(InteractionEnv):
         actions = jnp.asarray(actions, jnp.int32)
         chex.assert_shape(actions, self.action_shape)
         scene = state.scene
+        actions = SC.within_reach(scene, actions, c.reach_m)  # a unit out of reach keeps its grouping
         recent = SC.unit_recent(scene)  # [U, K]
         before = self.current_actions(state)
         new, _, raw = SC.scene_clip(params.net, key, scene, actions, space)
@@ -471,8 +482,8 @@ class SceneEnv(InteractionEnv):
         stepped = SceneState(new, state.episode_return + jnp.mean(r))
         info = {"r_smooth": jnp.mean(parts["r_smooth"]), "r_div": jnp.mean(parts["r_div"]),
                 "seam_jerk": parts["seam_jerk"], "episode_return": stepped.episode_return,
-                "transitions": G.transitions(before, actions)}
-        return scene_observations(new, c.episode_clips, c.actions), stepped, r, done, info
+                "transitions": G.transitions(before, actions), "actions": actions}  # as carried out
+        return scene_observations(new, c.episode_clips, c.actions, c.reach_m), stepped, r, done, info
 
 
 def data_seam_sigma2(windows: jax.Array, seam: int) -> float:

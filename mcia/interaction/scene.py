@@ -64,12 +64,23 @@ REFORM_EVERY = 1
 # 3 m mixes the crowd; with a planner trained in that world the TS claim and the 64-character
 # partner count hold, at a measured cost in contact and FID_i (docs/DECISIONS.md, "Units that mix").
 MET_PENALTY_M = 3.0
+# A unit whose real dancers stand farther apart than this (metres, pelvises at the last frame)
+# keeps its grouping: a swap there sends the new couples running metres in one clip. The greedy
+# forming joins whatever pairs are left, up to 15 m apart in a 64-character crowd, and a random
+# re-grouping swaps them (docs/DECISIONS.md, "A reach limit"). 0: no limit (the paper's).
+REACH_M = 4.0
 
 
 def check_met_penalty_m(value: float, name: str) -> None:
     """ValueError naming ``name`` (the flag or field) unless ``value`` is a penalty in metres >= 0."""
     if not value >= 0.0:
         raise ValueError(f"{name} must be >= 0 metres, got {value}")
+
+
+def check_reach_m(value: float, name: str) -> None:
+    """ValueError naming ``name`` (the flag or field) unless ``value`` is a distance in metres >= 0."""
+    if not value >= 0.0:
+        raise ValueError(f"{name} must be >= 0 metres (0: no limit), got {value}")
 
 
 def fresh_memory(partner: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
@@ -207,6 +218,30 @@ def unit_actions(partner: jax.Array, units: jax.Array) -> jax.Array:
     """Each unit's current re-grouping from the scene's partner table. partner ``[C]``,
     units ``[U, 4]`` -> ``[U]`` action indices; a partner outside the unit counts as none."""
     return jnp.argmax(grouping_match(partner[units], units), axis=-1).astype(jnp.int32)
+
+
+def unit_spread(scene: Scene) -> jax.Array:
+    """Each unit's largest horizontal distance (m) between two of its real characters' pelvises at
+    the last frame of their windows (0 for a unit with one real character). -> ``[U]``."""
+    hips = hips_xz(scene.window[:, -1:])[:, 0][scene.units]  # [U, 4, 2]
+    real = (scene.real > 0)[scene.units]  # [U, 4]
+    d = jnp.linalg.norm(hips[:, :, None] - hips[:, None], axis=-1)
+    return jnp.where(real[:, :, None] & real[:, None], d, 0.0).max(axis=(1, 2))
+
+
+def out_of_reach(scene: Scene, reach_m: float = REACH_M) -> jax.Array:
+    """``[U]`` bool: units whose real dancers stand farther apart than ``reach_m`` (static; 0: no
+    limit, every unit within reach), which keep their grouping (:func:`within_reach`)."""
+    if reach_m <= 0.0:
+        return jnp.zeros(scene.units.shape[0], bool)
+    return unit_spread(scene) > reach_m
+
+
+def within_reach(scene: Scene, actions: jax.Array, reach_m: float = REACH_M) -> jax.Array:
+    """``actions [U]`` with every unit out of reach (:func:`out_of_reach`) keeping its current
+    grouping instead. -> ``[U]``."""
+    current = unit_actions(scene.partner, scene.units)
+    return jnp.where(out_of_reach(scene, reach_m), current, jnp.asarray(actions, jnp.int32))
 
 
 def apply_actions(partner: jax.Array, units: jax.Array, actions: jax.Array) -> jax.Array:
@@ -420,11 +455,13 @@ def clip_rotations(features: jax.Array) -> jax.Array:
 
 def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: SpaceConfig,
             mesh=None, progress=None, *, reform_every: int = REFORM_EVERY,
-            met_penalty_m: float = MET_PENALTY_M) -> tuple[Scene, SceneClips]:
+            met_penalty_m: float = MET_PENALTY_M, reach_m: float = REACH_M) -> tuple[Scene, SceneClips]:
     """``clips`` clips of a scene as one ``lax.scan`` (jit and ``vmap`` over keys/scenes freely).
 
     policy: pure ``(key, scene) -> actions [U]``. A unit holding a character in its first clip
-    keeps its grouping (newcomers dance their first clip with the partner they came with).
+    keeps its grouping (newcomers dance their first clip with the partner they came with), and so
+    does a unit whose dancers stand farther apart than ``reach_m`` (static; :func:`out_of_reach`,
+    0: no limit), whatever the policy chose.
     mesh: optional device mesh over which each clip's units are split (see :func:`scene_clip`).
     progress: optional host function called with each finished clip's index (a progress bar).
     reform_every: static; before a clip whose index (``scene.clip``, 0 for the first after the
@@ -434,6 +471,7 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
     """
     if reform_every < 0:
         raise ValueError(f"rollout: reform_every must be >= 0 clips, got {reform_every}")
+    check_reach_m(reach_m, "rollout: reach_m")
 
     def body(scene, k):
         if progress is not None:
@@ -443,7 +481,7 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
         current = unit_actions(scene.partner, scene.units)
         chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
         first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
-        actions = jnp.where(first, current, chosen)
+        actions = jnp.where(first | out_of_reach(scene, reach_m), current, chosen)
         scene, new, raw = scene_clip(net, k_gen, scene, actions, config, mesh=mesh)
         if progress is not None:
             jax.debug.callback(progress, index, ordered=True)

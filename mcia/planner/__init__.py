@@ -41,12 +41,15 @@ def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
     action_set = planner_action_set(meta)
 
     window = int(meta.get("novelty_window", E.EnvConfig().novelty_window))
+    # Where the planner may only keep a grouping (a planner from before the reach limit: the default;
+    # a rollout keeps the grouping of a unit out of its own reach whatever the policy says).
+    reach_m = float(meta.get("reach_m", SC.REACH_M))
 
     def policy(key, scene):
         if scene.memory.shape[1] != window:  # static: raised while tracing
             raise ValueError(f"{path}: the planner was trained with a novelty window of {window} clips; the scene "
                              f"remembers {scene.memory.shape[1]} (scenes use groups.NOVELTY_WINDOW)")
-        obs = scene_observations(scene, episode_clips, action_set)
+        obs = scene_observations(scene, episode_clips, action_set, reach_m)
         pi, _ = jax.vmap(lambda o: network.apply(params, o))(obs)
         return pi.mode() if greedy else pi.sample(seed=key)
 

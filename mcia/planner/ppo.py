@@ -32,7 +32,6 @@ from flax.training.train_state import TrainState
 from jax.sharding import Mesh
 
 from mcia import sharding
-from mcia.interaction import groups as G
 from mcia.planner.network import Planner, PlannerConfig
 
 
@@ -169,10 +168,12 @@ def _epoch(carry, batch, apply_fn, config: PPOConfig):
 
 def update_metrics(traj: Transition, losses, update: jax.Array) -> dict:
     """An update's metrics: every entry of the environment's ``info`` averaged over the steps
-    (``episode_*`` entries over the steps that ended an episode), rewards, losses, entropy."""
+    (``episode_*`` entries over the steps that ended an episode; not ``actions``, indices whose
+    mean means nothing), rewards, losses, entropy."""
     done = traj.done.reshape(traj.done.shape[:2] + (-1,))[..., 0].astype(jnp.float32)  # [T, E] per environment
     finished = jnp.maximum(done.sum(), 1.0)
-    info = {k: (jnp.sum(v * done) / finished if k.startswith("episode_") else v.mean()) for k, v in traj.info.items()}
+    info = {k: (jnp.sum(v * done) / finished if k.startswith("episode_") else v.mean()) for k, v in traj.info.items()
+            if k != "actions"}
     names = ("loss", "value_loss", "actor_loss", "entropy")
     return {"update": update, "mean_reward": traj.reward.mean(), **info, "episodes": done.sum(),
             **{name: losses[i].mean() for i, name in enumerate(names)}}
@@ -276,8 +277,10 @@ def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_cli
     environment of ``U`` agents the policy acts for each unit and an episode's return is the sum
     over clips of the units' mean reward (a unit's return, comparable across scene sizes).
 
-    -> (returns ``[episodes]``, actions ``[clips, episodes, *action_shape]``, changed (same shape):
-    1 where the action changed someone's partner, a re-grouping, 0 where everyone kept theirs)."""
+    -> (returns ``[episodes]``, actions ``[clips, episodes, *action_shape]`` as the environment
+    carried them out (a unit out of reach keeps its grouping whatever the policy chose), changed
+    (same shape): 1 where the action changed someone's partner, a re-grouping, 0 where everyone
+    kept theirs)."""
     k_reset, k_run = jax.random.split(key)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, episodes), env_params)
     agent_shape = agents_of(env)
@@ -289,10 +292,10 @@ def evaluate(policy, env, env_params, key: jax.Array, episodes: int, episode_cli
         obs, state, total = carry
         k_pol, k_env = jax.random.split(k)
         action = jax.vmap(act)(jax.random.split(k_pol, episodes), obs)
-        changed = (G.transitions(jax.vmap(env.current_actions)(state), action) > 0).astype(jnp.float32)
-        obs, state, reward, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+        obs, state, reward, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, episodes), state, action, env_params)
-        return (obs, state, total + reward.reshape(episodes, -1).mean(axis=1)), (action, changed)
+        changed = (info["transitions"] > 0).astype(jnp.float32)
+        return (obs, state, total + reward.reshape(episodes, -1).mean(axis=1)), (info["actions"], changed)
 
     clips = env.config.episode_clips if episode_clips is None else episode_clips
     (_, _, total), (actions, changed) = jax.lax.scan(step, (obs, state, jnp.zeros(episodes)),

@@ -1,4 +1,4 @@
-"""Table 1 of the paper on our data, with paired intervals: InterGen, InterGen†, Ours and two controls.
+"""Table 1 of the paper on our data, with paired intervals: InterGen, InterGen†, Ours and three controls.
 
     python -m experiments.evaluate [--seeds 32] [--characters 4 16] [--clips 6] [--planner PATH] --out DIR
 
@@ -11,7 +11,10 @@ Each method runs ``seeds`` episodes per scene size on the SAME seed keys; the ep
 - ``InterGen†``: the coordinatable space (cross-group guidance on) with random re-groupings;
 - ``Ours``: the coordinatable space driven by the learned planner (the shipped one, or ``--planner``);
 - ``independent_pairs_grid``: independent pairs started on the grid (hip distance set by the spacing);
-- ``keep_partners``: the space with guidance, nobody re-groups (guidance-made jerk without planning).
+- ``keep_partners``: the space with guidance, nobody re-groups (guidance-made jerk without planning);
+- ``random_matchings``: the space with random re-groupings among the three matchings only, so that
+  every dancer always has a real partner, as under the shipped planner's action set (a fairer chance
+  baseline for it than InterGen†, most of whose re-groupings leave someone alone).
 
 Every claim is tested on the paired seeds: the difference of the two methods' statistics and its
 95 % seed-bootstrap interval; a claim holds only when the interval excludes 0 on the claimed
@@ -55,7 +58,8 @@ from mcia.interaction.space import PAPER_SPACE, SpaceConfig, warn_student_grid
 
 
 SLUGS = {"InterGen": "intergen", "InterGen†": "intergen_dagger", "Ours": "ours",
-         "independent_pairs_grid": "independent_pairs_grid", "keep_partners": "keep_partners"}
+         "independent_pairs_grid": "independent_pairs_grid", "keep_partners": "keep_partners",
+         "random_matchings": "random_matchings"}
 FID_RESAMPLES = 1000  # seed resamples of an FID claim (each one a pooled FID per method)
 
 
@@ -129,6 +133,7 @@ CLAIMS = (
     ("TS(Ours) < TS(InterGen†)", "TS", "Ours", "InterGen†", "less"),
     ("TS_raw(Ours) < TS_raw(InterGen†)", "TS_raw", "Ours", "InterGen†", "less"),
     ("TS(Ours) < TS(keep_partners)", "TS", "Ours", "keep_partners", "less"),
+    ("TS(Ours) < TS(random_matchings)", "TS", "Ours", "random_matchings", "less"),
     ("HD(Ours) > HD(InterGen)", "HD", "Ours", "InterGen", "greater"),
     ("non-partner close share(Ours) < share(InterGen)", "non_partner_close_share", "Ours", "InterGen", "less"),
     ("non-partner contact share(Ours) < share(InterGen)", "contact_depth_share", "Ours", "InterGen", "less"),

@@ -238,3 +238,20 @@ def test_space_for_keeps_a_caller_s_no_guidance():
     for method in ("InterGen†", "Ours", "keep_partners", "InterGen"):
         assert not space_for(method, unguided).guidance.enabled, method
     assert space_for("InterGen†", guided).sampler == guided.sampler  # nothing else is touched
+
+
+def test_random_matchings_control_draws_only_matchings_in_the_guided_space():
+    """The partnered chance baseline: uniform over the three perfect matchings (every dancer with a
+    real partner), in the space with guidance, as InterGen† but for the action set."""
+    from mcia.evaluation.methods import METHODS, policy_for, space_for
+    from mcia.interaction import groups as G
+
+    assert "random_matchings" in METHODS
+    assert space_for("random_matchings", S.SpaceConfig()).guidance.enabled
+    scene, _ = SC.empty_scene(16, S.SpaceConfig())
+    draw = jax.jit(jax.vmap(policy_for("random_matchings", "learned"), in_axes=(0, None)))
+    actions = np.asarray(draw(jax.random.split(jax.random.PRNGKey(0), 256), scene))  # [256, U]
+    np.testing.assert_array_equal(np.unique(actions), np.arange(G.NUM_MATCHINGS))
+    everything = np.asarray(jax.jit(jax.vmap(policy_for("InterGen†", "learned"), in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(0), 256), scene))
+    assert everything.max() >= G.NUM_MATCHINGS  # InterGen† draws from all ten

@@ -19,14 +19,16 @@ from mcia.interaction import scene as SC
 from mcia.interaction.space import SpaceConfig
 from mcia.planner import policy_by_name
 
-# The paper's rows (Table 1) under the paper's names, and two controls:
+# The paper's rows (Table 1) under the paper's names, and three controls:
 # InterGen: independent pairs, each in its own frame at the origin (what a two-character model
 #   does when it knows nothing of the others); InterGen†: the coordinatable space with random
 #   re-grouping; Ours: the space driven by the learned planner; independent_pairs_grid:
 #   independent pairs started on the grid; keep_partners: the space with guidance and nobody
-#   re-grouping (separates guidance-made jerk from planning).
-METHODS = ("InterGen", "InterGen†", "Ours", "independent_pairs_grid", "keep_partners")
-Method = Literal["InterGen", "InterGen†", "Ours", "independent_pairs_grid", "keep_partners"]
+#   re-grouping (separates guidance-made jerk from planning); random_matchings: the space with random
+#   re-grouping over the three matchings only, so every dancer always has a real partner as under the
+#   planner's action set (InterGen†'s uniform choice over all ten leaves someone alone at 7 of them).
+METHODS = ("InterGen", "InterGen†", "Ours", "independent_pairs_grid", "keep_partners", "random_matchings")
+Method = Literal["InterGen", "InterGen†", "Ours", "independent_pairs_grid", "keep_partners", "random_matchings"]
 INDEPENDENT = ("InterGen", "independent_pairs_grid")  # no cross-group guidance, nobody re-groups
 # The paper's Table 1 (one number per method; the paper does not say the scene size).
 PAPER_TABLE1 = {"InterGen": {"TS": 0.073, "HD": 0.567}, "InterGen†": {"TS": 0.117, "HD": 1.578},
@@ -51,6 +53,8 @@ def policy_for(method: str, planner: str):
         return SC.keep_policy
     if method == "InterGen†":
         return SC.random_policy
+    if method == "random_matchings":
+        return lambda key, scene: SC.random_policy(key, scene, matchings_only=True)
     if method != "Ours":
         raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
     return policy_by_name(planner)

@@ -96,8 +96,8 @@ class EvaluateConfig:
         if self.seeds < 2 or self.clips < 2 or not self.characters or min(self.characters) < 2:
             raise ValueError(f"--seeds >= 2, --clips >= 2 and --characters >= 2 needed, got "
                              f"{self.seeds}, {self.clips}, {self.characters}")
-        SC.check_met_penalty_m(self.met_penalty_m, "--met-penalty-m")
-        SC.check_reach_m(self.reach_m, "--reach-m")
+        SC.check_metres(self.met_penalty_m, "--met-penalty-m")
+        SC.check_metres(self.reach_m, "--reach-m", " (0: no limit)")
 
 
 def paper_cell(method: str, key: str) -> str:

@@ -73,8 +73,8 @@ class GenerateConfig:
             raise ValueError(f"--clips must be at least 1, got {self.clips}")
         if self.reform_every < 0:
             raise ValueError(f"--reform-every must be at least 0 (0: never), got {self.reform_every}")
-        SC.check_met_penalty_m(self.met_penalty_m, "--met-penalty-m")
-        SC.check_reach_m(self.reach_m, "--reach-m")
+        SC.check_metres(self.met_penalty_m, "--met-penalty-m")
+        SC.check_metres(self.reach_m, "--reach-m", " (0: no limit)")
 
 
 def check_outputs(config: GenerateConfig) -> None:

@@ -64,8 +64,8 @@ def run_method(net, method: str, characters: int, clips: int, space: SpaceConfig
                mesh=None, keep_episodes: bool = False, radii=None, met_penalty_m: float = SC.MET_PENALTY_M,
                reach_m: float = SC.REACH_M):
     """Compile and run one (method, size) batch over seed ``keys [K]`` (``radii``: the contact
-    metric's capsule radii; ``met_penalty_m``: how units re-form; ``reach_m``: beyond it a unit keeps its grouping). -> (metrics ``[K]``, episodes
-    or None, compile seconds, run seconds)."""
+    metric's capsule radii; ``met_penalty_m``: how units re-form; ``reach_m``: beyond it a unit
+    keeps its grouping). -> (metrics ``[K]``, episodes or None, compile seconds, run seconds)."""
     evaluate = EV.make_evaluator(characters, clips, policy, space_for(method, space),
                                  spacing=spacing_for(method, spacing), keep_episodes=keep_episodes, mesh=mesh,
                                  radii=radii, met_penalty_m=met_penalty_m, reach_m=reach_m)

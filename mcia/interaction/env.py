@@ -95,8 +95,8 @@ class EnvConfig:
         if not 1 <= self.div_tenure <= self.novelty_window:
             raise ValueError(f"EnvConfig: div_tenure must be in 1 .. novelty_window ({self.novelty_window}: "
                              f"tenure is counted in the novelty memory), got {self.div_tenure}")
-        SC.check_met_penalty_m(self.met_penalty_m, "EnvConfig: met_penalty_m")
-        SC.check_reach_m(self.reach_m, "EnvConfig: reach_m")
+        SC.check_metres(self.met_penalty_m, "EnvConfig: met_penalty_m")
+        SC.check_metres(self.reach_m, "EnvConfig: reach_m", " (0: no limit)")
         if self.div_weight < 0:
             raise ValueError(f"EnvConfig: div_weight (lambda_div) must be >= 0, got {self.div_weight}")
         if self.actions not in G.ACTION_SETS:

@@ -71,16 +71,11 @@ MET_PENALTY_M = 3.0
 REACH_M = 4.0
 
 
-def check_met_penalty_m(value: float, name: str) -> None:
-    """ValueError naming ``name`` (the flag or field) unless ``value`` is a penalty in metres >= 0."""
+def check_metres(value: float, name: str, zero: str = "") -> None:
+    """ValueError naming ``name`` (the flag or field) unless ``value`` is in metres >= 0 (a
+    ``MET_PENALTY_M`` or ``REACH_M``); ``zero`` says what 0 means, e.g. " (0: no limit)"."""
     if not value >= 0.0:
-        raise ValueError(f"{name} must be >= 0 metres, got {value}")
-
-
-def check_reach_m(value: float, name: str) -> None:
-    """ValueError naming ``name`` (the flag or field) unless ``value`` is a distance in metres >= 0."""
-    if not value >= 0.0:
-        raise ValueError(f"{name} must be >= 0 metres (0: no limit), got {value}")
+        raise ValueError(f"{name} must be >= 0 metres{zero}, got {value}")
 
 
 def fresh_memory(partner: jax.Array, window: int = G.NOVELTY_WINDOW) -> jax.Array:
@@ -471,7 +466,7 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
     """
     if reform_every < 0:
         raise ValueError(f"rollout: reform_every must be >= 0 clips, got {reform_every}")
-    check_reach_m(reach_m, "rollout: reach_m")
+    check_metres(reach_m, "rollout: reach_m", " (0: no limit)")
 
     def body(scene, k):
         if progress is not None:
@@ -479,9 +474,9 @@ def rollout(net: Net, key: jax.Array, scene: Scene, clips: int, policy, config: 
         scene = reform_units(scene, reform_every, met_penalty_m)
         k_pol, k_gen = jax.random.split(k)
         current = unit_actions(scene.partner, scene.units)
-        chosen = jnp.asarray(policy(k_pol, scene), jnp.int32)
+        chosen = within_reach(scene, policy(k_pol, scene), reach_m)
         first = ((scene.real > 0) & (scene.observed == 0))[scene.units].any(axis=1)
-        actions = jnp.where(first | out_of_reach(scene, reach_m), current, chosen)
+        actions = jnp.where(first, current, chosen)
         scene, new, raw = scene_clip(net, k_gen, scene, actions, config, mesh=mesh)
         if progress is not None:
             jax.debug.callback(progress, index, ordered=True)

@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> dict:
     result: dict = {}
     for prefix, sp in spaces.items():
         name_of = "paper configuration" if prefix else "default"
-        print(f"{name_of}: {sp.order} order, {sp.layout} layout, {sp.sampler.num_steps} DDIM steps", flush=True)
+        print(f"{name_of}: {sp.order} order, {sp.layout} layout, {sp.steps_label}", flush=True)
         env = E.InteractionEnv(E.EnvConfig(space=sp, pair_distance=SC.PAIR_SPACING))
         for batch in config.envs:
             point = env_point(env, params, batch, config, mesh)
@@ -299,9 +299,11 @@ def main(argv: list[str] | None = None) -> dict:
     result.update({
         "model": name,
         "ddim_steps": space.sampler.num_steps,
+        "solver": space.sampler.solver,
         "order": space.order,
         "layout": space.layout,
-        **({"paper_ddim_steps": PAPER_SPACE.sampler.num_steps, "paper_order": PAPER_SPACE.order,
+        **({"paper_ddim_steps": PAPER_SPACE.sampler.num_steps, "paper_solver": PAPER_SPACE.sampler.solver,
+            "paper_order": PAPER_SPACE.order,
             "paper_layout": PAPER_SPACE.layout} if config.paper else {}),
         "window": space.window,
         "observed": space.observed,

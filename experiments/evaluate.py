@@ -197,7 +197,7 @@ def versus_paper_markdown(entries: list[dict], space: SpaceConfig, model: str, p
     short = lambda path: "/".join(Path(path).parts[-2:])  # noqa: E731  e.g. salsa/model.msgpack
     models = f" (model `{short(model)}` against `{short(paper_model)}`)" if paper_model else ""
     lines = ["", f"## This space ({space.order} order, {space.layout} layout, {space.steps_label}) "
-             f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.sampler.num_steps} steps)"
+             f"against the paper's ({PAPER_SPACE.order}, {PAPER_SPACE.layout}, {PAPER_SPACE.steps_label})"
              f"{models}",
              "", "Difference = this space − the paper's, on the same seeds (lower is better for every statistic).", "",
              "| method | N | statistic | difference | 95 % interval | verdict |", "|---|---|---|---|---|---|"]

@@ -252,6 +252,8 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": frames,
         "seam_jerk_half_window": half,
         "ddim_steps": sampler.num_steps,
+        "ddim_spacing": sampler.timestep_spacing,
+        "solver": sampler.solver,
         "cfg_scale": sampler.cfg_scale,
         "model_step": meta.get("step"),
         "sampling_seconds": timing,

@@ -17,6 +17,7 @@ from mcia.diffusion import (
     count_params,
     cosine_schedule,
     ddim_step,
+    dpmpp_2m_step,
     ddim_timesteps,
     flops_per_forward,
     init_params,
@@ -279,7 +280,7 @@ def test_sampler_deterministic_per_key_and_vmap_equals_loop(trained_like, fast_s
 def test_sampler_stochastic_eta(trained_like, fast_sampler):
     model, params = trained_like
     observed, mask = _window()
-    noisy = dataclasses.replace(FAST, eta=1.0)
+    noisy = dataclasses.replace(FAST, eta=1.0, solver="ddim")
     a = make_sampler(model, params, noisy)(jax.random.PRNGKey(0), observed, mask, 0)
     b = fast_sampler(jax.random.PRNGKey(0), observed, mask, 0)
     chex.assert_tree_all_finite(a)
@@ -325,12 +326,14 @@ def test_classifier_free_guidance_combines_conditional_and_null():
         sample(denoise, jax.random.PRNGKey(0), observed, mask, config, 1)
 
 
+@pytest.mark.parametrize("solver", ["ddim", "dpmpp_2m"])
 @pytest.mark.parametrize("spacing", ["linspace", "trailing"])
-def test_sampler_matches_ddim_on_gaussian_data(schedule, spacing):
-    """With the exact posterior-mean denoiser for data ~ N(μ, σ²), each DDIM step is affine, so a
-    sample is ``gain · z + offset`` for the initial noise z; the sampler must reproduce the gain
-    and offset of an independent float64 recursion (checks noise, timesteps and coefficients).
-    More steps bring the gain to σ (DDIM's discretisation shrinks it with few steps)."""
+def test_sampler_matches_ddim_on_gaussian_data(schedule, spacing, solver):
+    """With the exact posterior-mean denoiser for data ~ N(μ, σ²), each DDIM (or DPM-Solver++(2M))
+    step is affine, so a sample is ``gain · z + offset`` for the initial noise z; the sampler must
+    reproduce the gain and offset of an independent float64 recursion written from the papers'
+    formulas (checks noise, timesteps, coefficients and, for 2M, the previous step's x0 it keeps).
+    More steps bring the gain to σ (the discretisation shrinks it with few steps)."""
     mu, sigma = 0.7, 0.3
     acp = schedule.alphas_cumprod
 
@@ -343,21 +346,67 @@ def test_sampler_matches_ddim_on_gaussian_data(schedule, spacing):
         acp64 = np.asarray(acp, np.float64)
         ts = ddim_timesteps(1000, num_steps, spacing)
         gain, offset = 1.0, 0.0
+        lam = lambda q: 0.5 * np.log(q / (1.0 - q))  # noqa: E731  log(α/σ)
+        x0_last, t_last = None, None
         for t, t_prev in zip(ts, list(ts[1:]) + [-1]):
             a, a_prev = acp64[t], (1.0 if t_prev < 0 else acp64[t_prev])
             k = np.sqrt(a) * sigma**2 / (a * sigma**2 + 1.0 - a)
-            x0 = (k * gain, mu - k * np.sqrt(a) * mu + k * offset)
-            eps = ((gain - np.sqrt(a) * x0[0]) / np.sqrt(1 - a), (offset - np.sqrt(a) * x0[1]) / np.sqrt(1 - a))
-            gain = np.sqrt(a_prev) * x0[0] + np.sqrt(1 - a_prev) * eps[0]
-            offset = np.sqrt(a_prev) * x0[1] + np.sqrt(1 - a_prev) * eps[1]
+            x0 = np.array([k * gain, mu - k * np.sqrt(a) * mu + k * offset])
+            if solver == "ddim" or t_prev < 0:
+                eps = (np.array([gain, offset]) - np.sqrt(a) * x0) / np.sqrt(1 - a)
+                gain, offset = np.sqrt(a_prev) * x0 + np.sqrt(1 - a_prev) * eps
+            else:  # Lu et al. 2022, DPM-Solver++(2M): first order at the first step
+                h = lam(a_prev) - lam(a)
+                d = x0 if x0_last is None else x0 + (x0 - x0_last) * h / (2.0 * (lam(a) - lam(acp64[t_last])))
+                gain, offset = (np.sqrt((1 - a_prev) / (1 - a)) * np.array([gain, offset])
+                                + np.sqrt(a_prev) * (1.0 - np.exp(-h)) * d)
+            x0_last, t_last = x0, t
         return gain, offset
 
     observed = jnp.zeros((2, 4, D))
     key = jax.random.PRNGKey(0)
     z = jax.random.normal(jax.random.split(key)[0], observed.shape)  # the sampler's initial noise
     for steps in (20, 4):
-        config = SamplerConfig(num_steps=steps, timestep_spacing=spacing, decode="positions")
+        config = SamplerConfig(num_steps=steps, timestep_spacing=spacing, solver=solver, decode="positions")
         draw = jax.jit(lambda k: sample(denoise, k, observed, 0.0, config, 0))(key)
         gain, offset = affine_map(steps)
         np.testing.assert_allclose(draw, gain * z + offset, atol=2e-4)
     assert abs(affine_map(1000)[0] - sigma) < 1e-3 and abs(affine_map(1000)[1] - mu) < 1e-3
+
+
+def test_dpmpp_2m_step_is_ddim_without_history_and_second_order_with_it(schedule):
+    """The first step (no previous x0) and the last (to the clean sample) are DDIM's update
+    exactly; in between, the update's error against the exact solution of the probability-flow
+    ODE falls with the step size's square (DDIM's: linearly). Data ~ N(μ, σ²) with the exact
+    denoiser, so the ODE is solved in closed form: x_t ↦ μ_t + √(ᾱ_t σ² + 1 − ᾱ_t) · z."""
+    key = jax.random.PRNGKey(3)
+    x_t, x0, x0_last = jax.random.normal(key, (3, 2, 4, 5))
+    np.testing.assert_allclose(dpmpp_2m_step(schedule, x_t, x0, x0_last, 600, 300, -1),
+                               ddim_step(schedule, x_t, x0, 600, 300), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(dpmpp_2m_step(schedule, x_t, x0, x0_last, 100, -1, 300), x0)
+    with pytest.raises(ValueError, match="eta 0"):
+        SamplerConfig(solver="dpmpp_2m", eta=0.5)
+    with pytest.raises(ValueError, match="solver"):
+        SamplerConfig(solver="euler")
+
+    mu, sigma = 0.7, 0.3
+    acp = np.asarray(schedule.alphas_cumprod, np.float64)
+    std = lambda t: np.sqrt(acp[t] * sigma**2 + 1.0 - acp[t])  # noqa: E731  marginal std at t
+    denoise = lambda x, t: mu + np.sqrt(acp[t]) * sigma**2 / std(t) ** 2 * (x - np.sqrt(acp[t]) * mu)  # noqa: E731
+    exact = lambda z, t: np.sqrt(acp[t]) * mu + std(t) * z  # noqa: E731  the ODE's path through z
+
+    def error(solver, stride):
+        """|x_{t−s} − exact| after one step from t = 500 (x at 500 + s given exactly)."""
+        t_last, t, t_prev = 500 + stride, 500, 500 - stride
+        z = np.float64(1.3)
+        x = exact(z, t)
+        args = (jnp.float32(x), jnp.float32(denoise(x, t)))
+        if solver == "ddim":
+            out = ddim_step(schedule, *args, t, t_prev)
+        else:
+            out = dpmpp_2m_step(schedule, *args, jnp.float32(denoise(exact(z, t_last), t_last)), t, t_prev, t_last)
+        return abs(float(out) - exact(z, t_prev))
+
+    ddim_ratio = error("ddim", 100) / error("ddim", 50)
+    second_ratio = error("dpmpp_2m", 100) / error("dpmpp_2m", 50)
+    assert 3.0 < ddim_ratio < 5.0 and 6.0 < second_ratio < 10.0, (ddim_ratio, second_ratio)

@@ -149,15 +149,19 @@ def test_a_student_sampled_off_its_grid_is_warned(capsys):
                                     {"train_config": {"distill_from": "teacher.msgpack", "distill_steps": 4}})
     plain = pretrained.make_model(config, params, stats, ("salsa",), {"train_config": {"distill_from": ""}})
     assert pretrained.distilled_steps(student) == 4 and pretrained.distilled_steps(plain) is None
-    four, twenty = SamplerConfig(num_steps=4), SamplerConfig(num_steps=20)
-    four_trailing = SamplerConfig(num_steps=4, timestep_spacing="trailing")
+    four, twenty = SamplerConfig(num_steps=4, solver="ddim"), SamplerConfig(num_steps=20, solver="ddim")
+    four_trailing = SamplerConfig(num_steps=4, timestep_spacing="trailing", solver="ddim")
+    four_2m = SamplerConfig(num_steps=4, solver="dpmpp_2m")
     assert not pretrained.warn_step_mismatch(student, four) and not pretrained.warn_step_mismatch(plain, twenty)
     assert pretrained.warn_step_mismatch(student, twenty, "s.msgpack")
     assert pretrained.warn_step_mismatch(student, four_trailing, "s.msgpack")  # the right count on another grid
     assert not pretrained.warn_step_mismatch(plain, four_trailing, "m.msgpack")  # a plain model takes any grid
+    assert pretrained.warn_step_mismatch(student, four_2m, "s.msgpack")  # the right grid, another update
+    assert not pretrained.warn_step_mismatch(plain, four_2m, "m.msgpack")
     out = capsys.readouterr().out
-    assert "distilled for 4 linspace DDIM steps, sampled here at 20 linspace" in out
-    assert "sampled here at 4 trailing" in out
+    assert "distilled for 4 linspace DDIM steps, sampled here at 20 linspace ddim" in out
+    assert "sampled here at 4 trailing ddim" in out
+    assert "sampled here at 4 linspace dpmpp_2m (--ddim-steps 4 --ddim-spacing linspace --ddim-solver ddim" in out
     # A scene space: its clips and its first clip (first_clip_steps) are checked each.
     from mcia.interaction.space import SpaceConfig, warn_student_grid
 
@@ -165,7 +169,7 @@ def test_a_student_sampled_off_its_grid_is_warned(capsys):
     assert not warn_student_grid(plain, SpaceConfig())
     assert warn_student_grid(student, SpaceConfig(sampler=four, first_clip_steps=20), "s.msgpack")
     out = capsys.readouterr().out
-    assert "a scene's first clip sampled here at 20 linspace (--first-clip-steps 4 is" in out
+    assert "a scene's first clip sampled here at 20 linspace ddim (--first-clip-steps 4 is" in out
     assert "its clips sampled" not in out
 
 

@@ -831,7 +831,8 @@ def test_first_clip_steps_samples_only_the_first_clip_at_its_count(net):
     assert not np.allclose(first_more.positions, first_plain.positions, atol=1e-3)  # the count mattered
     assert more.first_clip_sampler.num_steps == 5 and plain.first_clip_sampler is plain.sampler
     assert more.sampler == plain.sampler  # later clips: the sampler's own steps
-    assert (more.steps_label, plain.steps_label) == ("2 DDIM steps (a scene's first clip 5)", "2 DDIM steps")
+    assert (more.steps_label, plain.steps_label) == ("2 DPM-Solver++(2M) steps (a scene's first clip 5)",
+                                                     "2 DPM-Solver++(2M) steps")
     from mcia.interaction import env as E
     bank_more = E.generate_bank(net, key, 2, more)
     np.testing.assert_allclose(bank_more, E.generate_bank(net, key, 2, as_five), atol=1e-5)

@@ -16,7 +16,7 @@ from mcia.diffusion.sampler import (
     predict_x0,
     sample,
 )
-from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps, q_sample
+from mcia.diffusion.schedule import Schedule, cosine_schedule, ddim_step, ddim_timesteps, dpmpp_2m_step, q_sample
 
 __all__ = [
     "DenoiserConfig",
@@ -26,6 +26,7 @@ __all__ = [
     "count_params",
     "cosine_schedule",
     "ddim_step",
+    "dpmpp_2m_step",
     "ddim_timesteps",
     "flops_per_forward",
     "guide",

@@ -33,7 +33,7 @@ from mcia.diffusion.schedule import Schedule, ddim_timesteps, q_sample
 TeacherFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 # The teacher's steps are the sampler's (clean observed input, inpainting, eta 0, one network call);
 # num_steps is unused here (the steps are given).
-TEACHER_SAMPLER = SamplerConfig()
+TEACHER_SAMPLER = SamplerConfig(solver="ddim")  # a student learns to jump DDIM steps of the teacher
 
 
 def student_grid(num_train_steps: int, student_steps: int) -> tuple[np.ndarray, np.ndarray]:

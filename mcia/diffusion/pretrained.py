@@ -173,16 +173,19 @@ def distilled_steps(model: TwoCharacterModel) -> int | None:
 def warn_step_mismatch(model: TwoCharacterModel, sampler: SamplerConfig, where: str | Path = "model",
                        what: str = "sampled", hint: str = "") -> bool:
     """Print a warning (and return True) when a distilled student is sampled on another grid than
-    it was distilled for (another ``sampler.num_steps``, or a ``timestep_spacing`` other than the
-    "linspace" grid of ``distill.student_grid``): each of its steps jumps the teacher's several, so
-    its grid is fixed. ``what`` names the use ("sampled", "a scene's first clip sampled"); ``hint`` the
-    flags that would match (default: ``--ddim-steps S --ddim-spacing linspace``)."""
+    it was distilled for (another ``sampler.num_steps``, a ``timestep_spacing`` other than the
+    "linspace" grid of ``distill.student_grid``, or a ``solver`` other than the DDIM update it was
+    distilled through): each of its steps jumps the teacher's several, so its grid is fixed.
+    ``what`` names the use ("sampled", "a scene's first clip sampled"); ``hint`` the flags that
+    would match (default: ``--ddim-steps S --ddim-spacing linspace --ddim-solver ddim``)."""
     steps = distilled_steps(model)
-    if steps is None or (steps == sampler.num_steps and sampler.timestep_spacing == "linspace"):
+    if steps is None or (steps == sampler.num_steps and sampler.timestep_spacing == "linspace"
+                         and sampler.solver == "ddim"):
         return False
-    hint = hint or f"--ddim-steps {steps} --ddim-spacing linspace"
+    hint = hint or f"--ddim-steps {steps} --ddim-spacing linspace --ddim-solver ddim"
     print(f"warning: {where} is a student distilled for {steps} linspace DDIM steps, {what} here at "
-          f"{sampler.num_steps} {sampler.timestep_spacing} ({hint} is what it was trained for)", flush=True)
+          f"{sampler.num_steps} {sampler.timestep_spacing} {sampler.solver} ({hint} is what it was trained for)",
+          flush=True)
     return True
 
 

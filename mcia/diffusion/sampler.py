@@ -6,7 +6,7 @@ One ``lax.scan`` over the DDIM steps; each step:
     x0 = m ⊙ observed + (1 − m) ⊙ x0    # inpaint: keep the observed frames
     x0 = align(x0)                      # optional: blend the generated frames onto the observed ones
     x0 = x0 + s · ∇_x0 J(x0)            # guide (gradient w.r.t. x0 only, never through g)
-    x_{u−1} = DDIM(x_u, x0, u)
+    x_{u−1} = DDIM(x_u, x0, u)            # or DPM-Solver++(2M) from this x0 and the last (SamplerConfig.solver)
 
 and the final window's joint positions are integrated from its velocity features, starting at
 the last observed frame (``SamplerConfig.decode``, :func:`integrate_velocities`).
@@ -32,13 +32,17 @@ import numpy as np
 from mcia import representation as rep
 from mcia.data.skeleton import BONES, FOOT_JOINTS, PELVIS
 from mcia.diffusion.denoiser import DenoiserApply
-from mcia.diffusion.schedule import DDIM_SPACINGS, Schedule, cosine_schedule, ddim_step, ddim_timesteps
+from mcia.diffusion.schedule import (DDIM_SPACINGS, SOLVERS, Schedule, cosine_schedule, ddim_step, ddim_timesteps,
+                                    dpmpp_2m_step)
 
 # denoise_fn(x [B, 2, F, 262], t [B] int, motion_type [B] int) -> x0 [B, 2, F, 262]
 DenoiseFn = Callable[[jnp.ndarray, jnp.ndarray, jnp.ndarray], jnp.ndarray]
 # guidance_fn(x0 [2, F, 262]) -> scalar J, to be maximised
 GuidanceFn = Callable[[jnp.ndarray], jnp.ndarray]
 _GROUND_AXES = np.array([1.0, 0.0, 1.0], np.float32)  # x, z: the ground plane (y up)
+
+
+SOLVER_LABELS = {"ddim": "DDIM", "dpmpp_2m": "DPM-Solver++(2M)"}  # how tables and logs name a solver
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,11 @@ class SamplerConfig:
     # (clean input: a polish, not a denoising step); "trailing" ends at t = T/S − 1
     timestep_spacing: Literal["linspace", "trailing"] = dataclasses.field(default="linspace",
                                                                           metadata={"flag": "ddim-spacing"})
+    # The update from one step to the next: "ddim" (first order, schedule.ddim_step; InterGen's) or
+    # "dpmpp_2m" (DPM-Solver++(2M), schedule.dpmpp_2m_step: second order from the previous step's x0,
+    # the same one network call a step; deterministic, so it needs eta 0). Measured in scenes at 4
+    # steps (docs/DECISIONS.md): FID_g's excess over the paper's configuration +3.7 -> +1.5
+    solver: Literal["ddim", "dpmpp_2m"] = dataclasses.field(default="dpmpp_2m", metadata={"flag": "ddim-solver"})
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
     eta: float = 0.0  # DDIM stochasticity; 0 = deterministic given the initial noise
     # Feed the observed entries to the network clean (not noised) at every step, as models trained
@@ -86,6 +95,11 @@ class SamplerConfig:
             raise ValueError(f"SamplerConfig.timestep_spacing must be one of {DDIM_SPACINGS}, got {self.timestep_spacing!r}")
         if self.eta < 0.0:
             raise ValueError(f"SamplerConfig: eta must be >= 0, got {self.eta}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"SamplerConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.solver != "ddim" and self.eta != 0.0:
+            raise ValueError(f"SamplerConfig: solver {self.solver!r} is deterministic; it needs eta 0, got {self.eta} "
+                             "(a stochastic DDIM chain: --ddim-solver ddim)")
 
 
 def predict_x0(
@@ -313,14 +327,19 @@ def denoise_step(
     null_motion_type: int | None = None,
     guide_batch: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
     align: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
+    x0_last: jnp.ndarray | None = None,
+    t_last: jnp.ndarray | int = -1,
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """One step of Algorithm 1 for a batch of windows: predict x0 (one network call for the
-    batch), inpaint, align, guide, DDIM.
+    batch), inpaint, align, guide, then the solver's update (``config.solver``: DDIM, or
+    DPM-Solver++(2M) from this x0 and the previous step's).
 
     x_t, observed, mask: ``[B, 2, F, 262]``; t, t_prev int scalars, or ``[B]`` (``t_prev < 0``: the
     last step); motion_type ``[B]``; guide_batch: ``x0 [B, ...] -> guided x0`` (e.g. each window
     guided by :func:`guide`, or a Jacobi scheme guiding all windows against each other's
-    current x0); align: ``x0 -> x0`` (:func:`seam_aligner`). -> (x_{t_prev}, x0) ``[B, 2, F, 262]``.
+    current x0); align: ``x0 -> x0`` (:func:`seam_aligner`); x0_last, t_last: the previous step's
+    x0 and timestep for the "dpmpp_2m" solver (``t_last < 0`` or ``x0_last`` None: the first step,
+    a DDIM update). -> (x_{t_prev}, x0) ``[B, 2, F, 262]``.
     """
     x_in = inpaint(x_t, observed, mask) if config.clean_observed else x_t
     x0 = inpaint(predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type), observed, mask)
@@ -328,6 +347,10 @@ def denoise_step(
         x0 = align(x0)
     if guide_batch is not None:
         x0 = guide_batch(x0)
+    if config.solver == "dpmpp_2m":
+        if x0_last is None:
+            x0_last, t_last = x0, -1
+        return dpmpp_2m_step(schedule, x_t, x0, x0_last, t, t_prev, t_last), x0
     noise = window_noise(key, x_t.shape) if config.eta > 0.0 else None
     return ddim_step(schedule, x_t, x0, t, t_prev, config.eta, noise), x0
 
@@ -363,22 +386,24 @@ def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfi
     decode = window_decoder(jnp.broadcast_to(mask, observed.shape), stats, config)
     timesteps = ddim_timesteps(schedule.num_steps, config.num_steps, config.timestep_spacing)
     previous = np.append(timesteps[1:], -1).astype(np.int32)  # -1: the last step lands on x0
+    last = np.insert(timesteps[:-1], 0, -1).astype(np.int32)  # the step before (-1: none), for dpmpp_2m
     if jnp.ndim(key) == 2:  # one key per window
         noise_key, step_key = jnp.swapaxes(jax.vmap(jax.random.split)(key), 0, 1)
         step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, config.num_steps))(step_key), 0, 1)
     else:
         noise_key, step_key = jax.random.split(key)
         step_keys = jax.random.split(step_key, config.num_steps)
-    steps = (jnp.asarray(timesteps), jnp.asarray(previous), step_keys)
+    steps = (jnp.asarray(timesteps), jnp.asarray(previous), jnp.asarray(last), step_keys)
 
-    def step(x_t, inputs):
-        t, t_prev, k = inputs
-        x_prev, _ = denoise_step(denoise_fn, schedule, config, x_t, t, t_prev, k, observed, mask, motion_type,
-                                 null_motion_type, guide_batch, align)
-        return x_prev, None
+    def step(carry, inputs):
+        x_t, x0_last = carry
+        t, t_prev, t_last, k = inputs
+        x_prev, x0 = denoise_step(denoise_fn, schedule, config, x_t, t, t_prev, k, observed, mask, motion_type,
+                                  null_motion_type, guide_batch, align, x0_last, t_last)
+        return (x_prev, x0), None
 
     x_start = window_noise(noise_key, observed.shape)
-    x0, _ = jax.lax.scan(step, x_start, steps)
+    (x0, _), _ = jax.lax.scan(step, (x_start, jnp.zeros_like(x_start)), steps)
     raw = inpaint(x0, observed, mask)
     if decode is not None:
         raw = decode(raw)

@@ -1,4 +1,4 @@
-"""Cosine noise schedule, forward noising and the DDIM update.
+"""Cosine noise schedule, forward noising and the sampler's updates (DDIM, DPM-Solver++(2M)).
 
 The schedule is a NamedTuple of arrays, so it is a pytree: pass it into ``jit``-ed functions
 as an argument, never close over a global. Timesteps index the schedule from 0 (least noise)
@@ -87,6 +87,7 @@ def q_sample(schedule: Schedule, x0: jnp.ndarray, t: jnp.ndarray, noise: jnp.nda
 
 
 DDIM_SPACINGS = ("linspace", "trailing")
+SOLVERS = ("ddim", "dpmpp_2m")
 
 
 def ddim_timesteps(num_train_steps: int, num_sample_steps: int, spacing: str = "linspace") -> np.ndarray:
@@ -155,4 +156,52 @@ def ddim_step(
     if eta != 0.0:
         x_prev = x_prev + sigma * noise
     # Exactly x0 at the end, not x0 up to rounding of sqrt(1.0) and 0 * eps.
+    return jnp.where(_per_sample(final, x_t), x0_pred, x_prev)
+
+
+def _log_snr_half(alpha_cumprod: jnp.ndarray) -> jnp.ndarray:
+    """``λ = log(α / σ)`` with ``α = √ᾱ``, ``σ = √(1 − ᾱ)`` (half the log signal-to-noise ratio)."""
+    return 0.5 * (jnp.log(alpha_cumprod) - jnp.log1p(-alpha_cumprod))
+
+
+def dpmpp_2m_step(
+    schedule: Schedule,
+    x_t: jnp.ndarray,
+    x0_pred: jnp.ndarray,
+    x0_last: jnp.ndarray,
+    t: jnp.ndarray,
+    t_prev: jnp.ndarray,
+    t_last: jnp.ndarray,
+) -> jnp.ndarray:
+    """One DPM-Solver++(2M) update (Lu et al. 2022, "DPM-Solver++", Algorithm 2) from ``x_t`` to
+    ``x_{t_prev}``, the data-prediction multistep solver of second order: the same one network
+    call a step as DDIM, with the previous step's x0 used to correct the direction.
+
+    With ``α = √ᾱ``, ``σ = √(1 − ᾱ)``, ``λ = log(α/σ)``, ``h = λ_prev − λ_t`` and
+    ``r = (λ_t − λ_last) / h``:
+
+        D = (1 + 1/(2r)) · x0_pred − 1/(2r) · x0_last
+        x_prev = (σ_prev / σ_t) · x_t − α_prev · (e^{−h} − 1) · D
+
+    ``t_last`` is the timestep that ``x0_last`` was predicted at; ``t_last < 0`` means there is
+    none (the chain's first step), and then ``D = x0_pred``: exactly the DDIM update (η = 0). The
+    chain's last step (``t_prev < 0``) is also taken at first order, returning x0_pred exactly
+    (λ_prev = ∞ there; DPM-Solver++'s "lower order final", which keeps few-step chains stable).
+    x_t, x0_pred, x0_last: ``[...]`` (or ``[B, ...]`` with t, t_prev, t_last ``[B]``); t's int.
+    """
+    chex.assert_equal_shape([x_t, x0_pred, x0_last])
+    t, t_prev, t_last = (jnp.asarray(a) for a in (t, t_prev, t_last))
+    final = t_prev < 0
+    first = t_last < 0
+    a_t = schedule.alphas_cumprod[t]
+    a_prev = schedule.alphas_cumprod[jnp.maximum(t_prev, 0)]
+    a_last = schedule.alphas_cumprod[jnp.maximum(t_last, 0)]
+    lam_t, lam_prev, lam_last = _log_snr_half(a_t), _log_snr_half(a_prev), _log_snr_half(a_last)
+    h = lam_prev - lam_t
+    r = jnp.where(first, 1.0, (lam_t - lam_last) / h)
+    w = jnp.where(first | final, 0.0, 0.5 / r)  # the weight of the correction
+    d = x0_pred + _per_sample(w, x_t) * (x0_pred - x0_last)
+    ratio = _per_sample(jnp.sqrt((1.0 - a_prev) / (1.0 - a_t)), x_t)
+    coef = _per_sample(jnp.sqrt(a_prev) * -jnp.expm1(-h), x_t)
+    x_prev = ratio * x_t + coef * d
     return jnp.where(_per_sample(final, x_t), x0_pred, x_prev)

@@ -82,9 +82,11 @@ class SpaceConfig:
 
     @property
     def steps_label(self) -> str:
-        """The DDIM step counts for a table's notes: "4 DDIM steps (a scene's first clip 20)"."""
+        """The step counts and solver for a table's notes: "4 DPM-Solver++(2M) steps (a scene's first
+        clip 20)"."""
         first = self.first_clip_sampler.num_steps
-        return f"{self.sampler.num_steps} DDIM steps" + (f" (a scene's first clip {first})" if first != self.sampler.num_steps else "")
+        steps = f"{self.sampler.num_steps} {smp.SOLVER_LABELS[self.sampler.solver]} steps"
+        return steps + (f" (a scene's first clip {first})" if first != self.sampler.num_steps else "")
 
     @property
     def first_clip_sampler(self) -> smp.SamplerConfig:
@@ -106,7 +108,7 @@ def warn_student_grid(model: pretrained.TwoCharacterModel, space: SpaceConfig, w
 
 # The paper's configuration (groups one after another, every group slot computed, InterGen's
 # sampler cut to 20 DDIM steps): what benchmarks.env and evaluate's --versus-paper compare with.
-PAPER_SPACE = SpaceConfig(order="sequential", layout="slots", sampler=smp.SamplerConfig(num_steps=20))
+PAPER_SPACE = SpaceConfig(order="sequential", layout="slots", sampler=smp.SamplerConfig(num_steps=20, solver="ddim"))
 
 
 # --------------------------------------------------------------------------- geometry

@@ -1,12 +1,13 @@
-"""DDIM sampling with inpainting and classifier guidance on x0 (docs/METHOD.md §3, the paper's Algorithm 1).
+"""Sampling with inpainting and classifier guidance on x0 (docs/METHOD.md §3, the paper's
+Algorithm 1), each step's update DPM-Solver++(2M)'s (the default) or DDIM's (``SamplerConfig.solver``).
 
-One ``lax.scan`` over the DDIM steps; each step:
+One ``lax.scan`` over the sampler's steps; each step:
 
     x0 = g(x_u, u)                      # predict_x0 (classifier-free guidance if cfg_scale != 1)
     x0 = m ⊙ observed + (1 − m) ⊙ x0    # inpaint: keep the observed frames
     x0 = align(x0)                      # optional: blend the generated frames onto the observed ones
     x0 = x0 + s · ∇_x0 J(x0)            # guide (gradient w.r.t. x0 only, never through g)
-    x_{u−1} = DDIM(x_u, x0, u)            # or DPM-Solver++(2M) from this x0 and the last (SamplerConfig.solver)
+    x_{u−1} = update(x_u, x0, u)        # DDIM, or DPM-Solver++(2M) with the previous step's x0 too
 
 and the final window's joint positions are integrated from its velocity features, starting at
 the last observed frame (``SamplerConfig.decode``, :func:`integrate_velocities`).

@@ -50,8 +50,9 @@ class SpaceConfig:
     # four group slots of every unit (an unused slot's work is thrown away); "packed" only the real
     # groups, U at a time (units_clip). The same clips wherever no unit has four groups.
     layout: Literal["slots", "packed"] = "packed"
-    # 4 DDIM steps: 8x the paper configuration's environment rate; at N = 16 against it (16 seeds):
-    # TS, foot skating and FID_k better, FID_g and the non-partner close share worse (docs/DECISIONS.md)
+    # 4 steps (DPM-Solver++(2M), SamplerConfig.solver): 8x the paper configuration's environment rate;
+    # at N = 16 against it (16 seeds): TS, close share, FID_k and FID_i level, contact and foot skating
+    # better, FID_g worse (+1.5; +3.7 with DDIM's update) (docs/DECISIONS.md)
     sampler: smp.SamplerConfig = smp.SamplerConfig(num_steps=4)
     guidance: GuidanceConfig = GuidanceConfig()
     # Frames over which a clip's generated frames are blended onto its observed ones (0 = off;

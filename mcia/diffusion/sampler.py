@@ -48,7 +48,7 @@ SOLVER_LABELS = {"ddim": "DDIM", "dpmpp_2m": "DPM-Solver++(2M)"}  # how tables a
 
 @dataclass(frozen=True)
 class SamplerConfig:
-    """DDIM sampler settings (static: changing one recompiles). How strongly a caller guides and
+    """Sampler settings (static: changing one recompiles). How strongly a caller guides and
     whether it blends seams are the caller's settings (``SpaceConfig.guidance_scale``,
     ``SpaceConfig.seam_blend``), passed to :func:`sample` as ``guidance_scale`` and ``align``."""
 
@@ -64,7 +64,7 @@ class SamplerConfig:
     # steps (docs/DECISIONS.md): FID_g's excess over the paper's configuration +3.7 -> +1.5
     solver: Literal["ddim", "dpmpp_2m"] = dataclasses.field(default="dpmpp_2m", metadata={"flag": "ddim-solver"})
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
-    eta: float = 0.0  # DDIM stochasticity; 0 = deterministic given the initial noise
+    eta: float = 0.0  # DDIM stochasticity (solver "ddim" only); 0 = deterministic given the initial noise
     # Feed the observed entries to the network clean (not noised) at every step, as models trained
     # with observed-prefix conditioning (TrainConfig.prefix_prob > 0) saw them. False is plain
     # replacement inpainting, which leaves a jump at the seam (docs/DECISIONS.md).

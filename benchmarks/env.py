@@ -51,7 +51,7 @@ import numpy as np
 
 from mcia.data.dataset import cache_field, source_field
 from mcia.data.skeleton import FPS
-from mcia.interaction.space import PAPER_SPACE, SpaceConfig
+from mcia.interaction.space import PAPER_SPACE, SpaceConfig, for_model
 
 LONG_S = 20.0  # a call this slow is timed once: repeating it only costs minutes
 SIGMA2_FALLBACK = 1.0e3  # (m/s^2)^2, when no real window is at hand (timings do not depend on it)
@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"model: {name} (width {model.config.width}, {model.config.blocks} blocks); "
           f"device: {jax.devices()[0].platform} x{sharding.mesh_size(mesh)}", flush=True)
     net = model.net()
-    space = config.space
+    space = for_model(model, config.space, name)
     if space.window > model.config.max_frames:
         raise ValueError(f"window {space.window} frames is longer than the model's max_frames "
                          f"{model.config.max_frames}")

@@ -150,7 +150,7 @@ def sampler_point(model, batch: int, config: BenchConfig, repeats: int, keep_com
     from mcia.diffusion import pretrained
     from mcia.diffusion.denoiser import flops_per_forward
 
-    sampler = config.sampler
+    sampler = pretrained.resolve_sampler(model, config.sampler)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), batch)
     shape = (batch, 2, config.frames, model.config.feature_dim)
     observed, mask = jnp.zeros(shape), jnp.zeros(shape[:-1] + (1,))

@@ -42,7 +42,7 @@ from mcia.evaluation import reference as REF
 from mcia.evaluation.methods import fmt, policy_for, run_method, space_for
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
-from mcia.interaction.space import SpaceConfig, warn_student_grid
+from mcia.interaction.space import SpaceConfig, for_model
 
 DEFAULT_FIGHTING_MODEL = Path(pretrained.DEFAULT_MODEL_PATH).parents[1] / "fighting" / "model.msgpack"
 ROWS = ("adding_characters", "large_scene_32", "large_scene_64", "transfer_fighting")
@@ -164,7 +164,8 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     model = pretrained.load_model(config.model)
-    warn_student_grid(model, config.space, config.model)
+    requested_space = config.space  # the fighting model resolves its own solver from it
+    config = dataclasses.replace(config, space=for_model(model, config.space, config.model))
     net = model.net()
     ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)
     data_jerk, fid_ref = float(ref["data_mean_jerk"]), REF.feature_stats(ref)
@@ -173,8 +174,8 @@ def main(argv: list[str] | None = None) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.seeds)
     rows, timing, notes = [], {}, []
 
-    def batched_row(name, net_, n, reference, figure):
-        metrics, episodes, compile_s, run_s = run_method(net_, "Ours", n, config.clips, config.space, config.spacing,
+    def batched_row(name, net_, n, reference, figure, space_=config.space):
+        metrics, episodes, compile_s, run_s = run_method(net_, "Ours", n, config.clips, space_, config.spacing,
                                                          policy, keys, None, keep_episodes=True,
                                                          radii=reference["bone_radii"])
         row = {"method": name, "characters": n, "compile_s": round(compile_s, 1),
@@ -203,7 +204,10 @@ def main(argv: list[str] | None = None) -> dict:
             fighting = pretrained.load_model(path)
             f_ref, f_where = REF.reference_for(path, fighting, config.space.new, "", config.cache)
             f_jerk = float(f_ref["data_mean_jerk"])
-            row = batched_row(name, fighting.net(), config.transfer_characters, f_ref, f"{name}_keyframes.png")
+            f_space = for_model(fighting, requested_space, str(path))
+            row = batched_row(name, fighting.net(), config.transfer_characters, f_ref, f"{name}_keyframes.png",
+                              f_space)
+            row["solver"] = f_space.sampler.solver
             row["model"] = portable(str(path))  # relative to the repository root when inside it
             row["motion_type"] = fighting.motion_types[0]
             rows.append(row)

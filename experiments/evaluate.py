@@ -54,7 +54,7 @@ from mcia.evaluation import stats as ST
 from mcia.evaluation.methods import METHODS, PAPER_TABLE1, Method, fmt, policy_for, run_method
 from mcia.interaction import env as E
 from mcia.interaction import scene as SC
-from mcia.interaction.space import PAPER_SPACE, SpaceConfig, warn_student_grid
+from mcia.interaction.space import PAPER_SPACE, SpaceConfig, for_model
 
 
 SLUGS = {"InterGen": "intergen", "InterGen†": "intergen_dagger", "Ours": "ours",
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> dict:
     sharding.maybe_initialize_distributed()  # before anything else touches the devices
     t_start = time.time()
     model = pretrained.load_model(config.model)
-    warn_student_grid(model, config.space, config.model)
+    config = dataclasses.replace(config, space=for_model(model, config.space, config.model))
     net = model.net()
     paper_net = pretrained.load_model(config.paper_model).net() if config.paper_model else net
     ref, ref_where = REF.reference_for(config.model, model, config.space.new, config.data, config.cache)

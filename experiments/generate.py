@@ -41,7 +41,7 @@ from mcia.data.skeleton import FPS
 from mcia.diffusion import pretrained
 from mcia.evaluation import scene_metrics as sm
 from mcia.interaction import scene as SC
-from mcia.interaction.space import SpaceConfig, warn_student_grid
+from mcia.interaction.space import SpaceConfig, for_model
 from mcia.planner import policy_by_name
 
 
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
     check_outputs(config)
     policy = policy_by_name(config.planner, config.matchings_only)
     model = pretrained.load_model(config.model)
-    warn_student_grid(model, config.space, config.model)
+    config = dataclasses.replace(config, space=for_model(model, config.space, config.model))
     net = model.net()
     space = config.space
     t0 = time.time()

@@ -50,7 +50,7 @@ from mcia.cli import parse_config, run_main
 from mcia.diffusion import pretrained
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
-from mcia.interaction.space import warn_student_grid
+from mcia.interaction.space import for_model
 from mcia.planner import ppo
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any training seed
@@ -268,7 +268,8 @@ def main(argv: list[str] | None = None) -> dict:
     mesh = sharding.make_mesh(config.devices or None)
     sharding.check_divisible(config.ppo.num_envs, mesh, "--envs")
     model = pretrained.load_model(config.model)
-    warn_student_grid(model, config.env.space, config.model)
+    config = dataclasses.replace(config, env=dataclasses.replace(
+        config.env, space=for_model(model, config.env.space, config.model)))
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     env, env_params = make_env(config, model)

@@ -35,6 +35,7 @@ from mcia.diffusion import pretrained
 from mcia.evaluation import motion_metrics as mm
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
+from mcia.interaction.space import for_model
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +86,8 @@ def main(argv: list[str] | None = None) -> dict:
     config = parse_config(RewardVarianceConfig, argv, description=__doc__)
     t0 = time.time()
     model = pretrained.load_model(config.model)
+    config = dataclasses.replace(config, env=dataclasses.replace(
+        config.env, space=for_model(model, config.env.space, config.model)))
     env = E.InteractionEnv(config.env)
     key = jax.random.PRNGKey(config.seed)
     params = E.make_params(env, model.net(), jax.random.fold_in(key, 77), jax.random.fold_in(key, 78))

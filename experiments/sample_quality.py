@@ -11,7 +11,9 @@ held-out pairs; window length and stride too): foot skating (m/frame, feet in co
 height), bone-length error (against the nearer of the two dancers' median held-out skeletons;
 the lead and the follow have different sizes and the model may draw either as person A),
 penetration share (partner hip distance < 0.2 m), partner hip distance (median, histogram),
-mean jerk (FlowMDM's). Inpainted windows are scored on their generated frames (with the frames
+mean jerk (FlowMDM's), partner drift (the mean change of the partner hip distance over the
+generated frames, from the last observed frame; the data's over the same frames: a model whose
+continuations bring partners closer, clip after clip, shows it here). Inpainted windows are scored on their generated frames (with the frames
 before them that jerk and skating need at the seam); unconditional windows and data windows on
 every frame. The seam of the inpainted windows (no blending): median pelvis and whole-body jump
 from the last observed to the first generated frame and the raw seam jerk peak
@@ -191,7 +193,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{model.config.blocks} blocks); {len(test)} held-out windows of {frames} frames, "
           f"pairs {data_info['test_pairs']}")
 
-    sampler = config.sampler
+    sampler = pretrained.resolve_sampler(model, config.sampler)
     pretrained.warn_step_mismatch(model, sampler, model_path)
     n, h = config.samples, config.observed_frames
     key_uncond, key_inpaint = jax.random.split(jax.random.PRNGKey(config.seed))
@@ -209,6 +211,8 @@ def main(argv: list[str] | None = None) -> dict:
     data_positions = np.asarray(rep.features_to_positions(jnp.asarray(test)))  # [M, 2, F, 22, 3]
     references = jnp.asarray(median_skeletons(data_positions))
     data = {k: np.asarray(v) for k, v in window_metrics(jnp.asarray(data_positions), references, 0).items()}
+    # The data's drift over the frames the inpainted samples generate (the other data scores: every frame).
+    data_drift = float(window_metrics(jnp.asarray(data_positions), references, h)["partner_drift_m"])
     kinds, timing = {}, {}
     for name, mask in masks.items():
         key, obs = inputs[name]
@@ -227,11 +231,11 @@ def main(argv: list[str] | None = None) -> dict:
     files = write_pictures(out, kinds, data["hip_distance"], min(config.animated, n), h)
 
     scalar_keys = ("median_partner_hip_distance_m", "penetration_share", "foot_skating", "bone_length_error_m",
-                   "mean_jerk", "foot_contact_share")
+                   "mean_jerk", "foot_contact_share", "partner_drift_m")
     scalars = lambda m: {k: round(float(m[k]), 6) for k in scalar_keys}  # noqa: E731
     # The seam: last observed -> first generated frame of the inpainted samples, the data at the same frame.
     half = seams.fitting_half(frames, h)
-    data_s = scalars(data) | seam_scalars(data_positions, h, half)
+    data_s = scalars(data) | seam_scalars(data_positions, h, half) | {"partner_drift_m": round(data_drift, 6)}
     inpainted_s = scalars(kinds["inpainted"]) | seam_scalars(kinds["inpainted"]["positions"], h, half)
     # FID of the generated frames h: against every held-out window's frames h:; the data's own is
     # the split-half floor (one half of the held-out windows against the other).

@@ -14,7 +14,8 @@ seam blending, in two kinds, as a scene uses the model:
 
 Scored (``mcia.evaluation.seams``; the sample-quality experiment's window metrics): pelvis and
 whole-body seam jump (median, m), the raw seam jerk peak (peak of the mean jerk curve around the
-seam), partner hip distance, penetration and foot skating on the generated frames, and FID_k,
+seam), partner hip distance, partner drift (the mean change of the partner hip distance from the
+last observed to the last frame), penetration and foot skating on the generated frames, and FID_k,
 FID_g, FID_i (``mcia.evaluation.realism``) of the generated frames (the seam is scored apart)
 — each beside the data's value on the held-out windows at the same frames. Only persons with an
 observed prefix count for the seam. Two diagnostics of where the jump comes from: the generated
@@ -69,9 +70,9 @@ LEGACY_FOOT_LOCK = 0.0  # rows measured before SamplerConfig.decode_foot_lock ex
 CSV_COLUMNS = (
     "model", "step", "ddim_steps", "kind", "decode", "decode_foot_lock", "seam_jump_m", "seam_jump_body_m", "seam_jerk_peak", "generated_step_m",
     "first_frame_to_data_m", "joint_speed_m", "fid_k", "fid_g", "fid_i",
-    "median_partner_hip_distance_m", "penetration_share", "foot_skating",
+    "median_partner_hip_distance_m", "partner_drift_m", "penetration_share", "foot_skating",
     "data_seam_jump_m", "data_seam_jump_body_m", "data_seam_jerk_peak", "data_mean_jerk", "data_joint_speed_m",
-    "data_median_partner_hip_distance_m", "data_penetration_share", "data_foot_skating", "seconds",
+    "data_median_partner_hip_distance_m", "data_partner_drift_m", "data_penetration_share", "data_foot_skating", "seconds",
 )
 
 
@@ -140,7 +141,8 @@ def data_reference(test: np.ndarray, h: int, half: int) -> dict:
         "seam": seams.summarize(seams.seam_scores(jnp.asarray(positions), h, half)),
         "mean_jerk": float(jnp.mean(mm.jerk_curve(jnp.asarray(positions)))),
         "joint_speed_m": float(np.median(joint_speed(positions[:, :, h:]))),
-        "quality": {k: float(quality[k]) for k in ("median_partner_hip_distance_m", "penetration_share", "foot_skating")},
+        "quality": {k: float(quality[k]) for k in ("median_partner_hip_distance_m", "partner_drift_m",
+                                                   "penetration_share", "foot_skating")},
     }
 
 
@@ -166,7 +168,8 @@ def measure_model(path: str, config: SeamCurveConfig, cache: dict,
     keys = jax.random.split(jax.random.PRNGKey(config.seed), n)
     rows = []
     for steps, decode in todo:
-        sampler = SamplerConfig(num_steps=steps, decode=decode)  # raw seams: sample_batch blends nothing
+        # raw seams (sample_batch blends nothing), the model's own solver
+        sampler = pretrained.resolve_sampler(model, SamplerConfig(num_steps=steps, decode=decode))
         for kind, (mask, persons) in kind_masks(n, frames, h).items():
             t0 = time.time()
             x0 = jax.block_until_ready(pretrained.sample_batch(model, keys, observed, mask, motion_type, sampler))

@@ -23,6 +23,7 @@ from mcia.cli import command_flags, parse_config, run_main
 from mcia.data.dataset import prepare
 from mcia.diffusion import pretrained
 from mcia.diffusion.sampler import SamplerConfig
+from mcia.diffusion.schedule import SOLVERS
 from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import reference as REF
 from mcia.interaction.env import data_seam_sigma2
@@ -38,6 +39,13 @@ class ShipConfig:
     # experiments.seam_curve's seam_curve.json; its rows of models in the run's directory go into
     # TRAINING.md ("" = none)
     seam_curve: str = ""
+    # The solver the model recommends (meta "sampler"): what SamplerConfig.solver "auto", the
+    # default, samples it with. "" = none recorded (DPM-Solver++(2M); DDIM for a distilled student).
+    solver: str = ""
+
+    def __post_init__(self):
+        if self.solver not in ("",) + SOLVERS:
+            raise ValueError(f"--solver must be one of {SOLVERS} (or empty), got {self.solver!r}")
 
 
 SEAM_COLUMNS = (("seam_jump_m", "pelvis seam jump (m)", 3), ("seam_jerk_peak", "seam jerk peak", 3),
@@ -123,6 +131,8 @@ def main(argv: list[str] | None = None) -> dict:
         distill_line = (f"- sampler distillation: sampled at {tc['distill_steps']} DDIM steps (`--ddim-steps "
                         f"{tc['distill_steps']}`), each trained to take the teacher's {tc['distill_substeps']} "
                         "DDIM steps with inpainting\n")
+    solver_line = (f"- recommended solver: {config.solver} (what `--ddim-solver auto`, the default, samples it with)\n"
+                   if config.solver else "")
     seam = SpaceConfig().observed
     sigma2 = data_seam_sigma2(dataset.train, seam)
     record = {
@@ -138,6 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
         "seam_frame": seam,
         "base_model": base_lines.strip(),
         "prefix_prob": tc.get("prefix_prob", 0.0),
+        **({"sampler": {"solver": config.solver}} if config.solver else {}),
     }
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -157,7 +168,7 @@ Trained with
 {base_lines}
 (resumable: the same command continues from `runs/.../checkpoint.msgpack`), then shipped with
 
-    python -m experiments.ship_model --run {config.run}{f" --seam-curve {config.seam_curve}" if config.seam_curve else ""}
+    python -m experiments.ship_model --run {config.run}{f" --seam-curve {config.seam_curve}" if config.seam_curve else ""}{f" --solver {config.solver}" if config.solver else ""}
 
 - model: {json.dumps(dataclasses.asdict(model.config))}
 - motion types: {list(model.motion_types)} (null type for classifier-free guidance: {model.null_motion_type})
@@ -170,7 +181,7 @@ Trained with
 - data seam jerk energy (sigma^2 of the planner's r_smooth): {sigma2:.2f}
 - observed-prefix conditioning: {record['prefix_prob']} of the samples had their first
   {tc.get('prefix_frames', 10)} frames clean in the input (what inpainting with clean observed frames needs)
-{distill_line}
+{distill_line}{solver_line}
 Validation loss (EMA parameters) over training:
 
 | step | validation loss | validation MSE |

@@ -410,3 +410,38 @@ def test_dpmpp_2m_step_is_ddim_without_history_and_second_order_with_it(schedule
     ddim_ratio = error("ddim", 100) / error("ddim", 50)
     second_ratio = error("dpmpp_2m", 100) / error("dpmpp_2m", 50)
     assert 3.0 < ddim_ratio < 5.0 and 6.0 < second_ratio < 10.0, (ddim_ratio, second_ratio)
+
+
+def test_auto_solver_resolves_to_a_models_recommendation_else_2m(trained_like):
+    """"auto" (the default) is DPM-Solver++(2M) unless a model recommends another (its file's
+    meta "sampler"), or eta > 0 asks for DDIM; an explicit solver is never overridden."""
+    from mcia.diffusion import pretrained
+
+    assert SamplerConfig().solver == "auto"
+    assert SamplerConfig().resolved().solver == "dpmpp_2m"
+    assert SamplerConfig(eta=0.5).resolved().solver == "ddim"
+    assert SamplerConfig().resolved("ddim").solver == "ddim"
+    assert SamplerConfig(solver="dpmpp_2m").resolved("ddim").solver == "dpmpp_2m"
+    with pytest.raises(ValueError, match="recommended solver must be one of"):
+        SamplerConfig().resolved("euler")
+    with pytest.raises(ValueError, match="eta 0"):
+        SamplerConfig(eta=0.5).resolved("dpmpp_2m")
+    # Sampling with "auto" is sampling with 2M, bit for bit.
+    model, params = trained_like
+    observed, mask = _window()
+    auto = make_sampler(model, params, dataclasses.replace(FAST, solver="auto"))(jax.random.PRNGKey(0), observed, mask, 0)
+    two_m = make_sampler(model, params, dataclasses.replace(FAST, solver="dpmpp_2m"))(jax.random.PRNGKey(0), observed,
+                                                                                   mask, 0)
+    ddim = make_sampler(model, params, dataclasses.replace(FAST, solver="ddim"))(jax.random.PRNGKey(0), observed, mask, 0)
+    np.testing.assert_array_equal(auto, two_m)
+    assert not np.allclose(auto, ddim, atol=1e-4)
+    # The shipped models: the fighting model's file recommends DDIM, the salsa model's nothing.
+    fighting = pretrained.load_model(pretrained.DEFAULT_MODEL_PATH.parents[1] / "fighting" / "model.msgpack")
+    assert pretrained.resolve_sampler(fighting, SamplerConfig()).solver == "ddim"
+    assert pretrained.resolve_sampler(pretrained.load_default(), SamplerConfig()).solver == "dpmpp_2m"
+    from mcia.interaction.space import SpaceConfig, for_model
+
+    space = for_model(fighting, SpaceConfig())
+    assert space.sampler.solver == "ddim" and space.first_clip_sampler.solver == "ddim"
+    assert "4 DDIM steps" in space.steps_label
+

@@ -171,6 +171,10 @@ def test_a_student_sampled_off_its_grid_is_warned(capsys):
     out = capsys.readouterr().out
     assert "a scene's first clip sampled here at 20 linspace ddim (--first-clip-steps 4 is" in out
     assert "its clips sampled" not in out
+    # The default solver, "auto", samples a student with the DDIM update it learned: no warning.
+    assert pretrained.recommended_solver(student) == "ddim" and pretrained.recommended_solver(plain) is None
+    assert not pretrained.warn_step_mismatch(student, SamplerConfig(num_steps=4))
+    assert capsys.readouterr().out == ""
 
 
 def test_versus_paper_header_names_a_student_and_its_teacher():

@@ -183,3 +183,17 @@ def test_sample_quality_missing_model_is_one_clear_error(tmp_path, capsys):
     assert exit_info.value.code == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "experiments.train_diffusion" in err[0]
+
+
+@variants
+def test_partner_drift_is_the_change_of_hip_distance_after_the_last_observed_frame(variant):
+    from mcia.evaluation.held_out import window_metrics
+
+    windows = np.stack([pair(0.8), pair(0.8)])
+    windows[0, 1, :, :, 0] += 0.01 * np.arange(FRAMES)[:, None]  # B walks away, 1 cm a frame
+    references = jnp.asarray(np.stack([mm.bone_lengths(jnp.asarray(standing()[0]))] * 2))
+    metrics = variant(window_metrics, static_argnames="start") if variant is jax.jit else window_metrics
+    whole = metrics(jnp.asarray(windows), references, start=0)
+    assert float(whole["partner_drift_m"]) == pytest.approx(0.01 * (FRAMES - 1) / 2, abs=1e-5)
+    after = metrics(jnp.asarray(windows), references, start=4)  # from frame 3 to the last
+    assert float(after["partner_drift_m"]) == pytest.approx(0.01 * (FRAMES - 1 - 3) / 2, abs=1e-5)

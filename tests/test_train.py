@@ -104,3 +104,67 @@ def test_other_model_config_refuses_to_resume(tmp_path):
     train(cfg, data, data[:0], stats, progress=False)
     with pytest.raises(ValueError, match="another model config"):
         train(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, width=64), steps=3), data, data[:0], stats, progress=False)
+
+
+# ----------------------------------------------------------------------------- the integrated loss terms
+
+variants = pytest.mark.parametrize("variant", [lambda f: f, jax.jit], ids=["eager", "jit"])
+
+
+def _loss_batch(frames=8):
+    x = _synthetic_windows(2, frames=frames)  # [2, 2, F, 262]
+    stats = rep.compute_norm_stats(x)
+    return jnp.asarray(x), stats
+
+
+def test_integrate_reproduces_positions_from_their_velocities():
+    from mcia.diffusion.losses import integrate
+
+    x, _ = _loss_batch()
+    pos, vel = rep.features_to_positions(x), rep.features_to_velocities(x)
+    np.testing.assert_allclose(np.asarray(integrate(pos[:, :, 0], vel)), np.asarray(pos), atol=1e-5)
+
+
+@variants
+def test_integrated_terms_see_a_velocity_bias_and_not_the_position_channel(variant):
+    from mcia.diffusion.losses import LossWeights, diffusion_loss
+
+    x, stats = _loss_batch()
+    frames, t = x.shape[2], jnp.array([10, 500])
+    target = rep.normalize(x, stats)
+    loss = variant(lambda p, m=None: diffusion_loss(p, target, t, stats, LossWeights(integrated=2.0), m))
+    same = loss(target)
+    assert abs(float(same.integrated)) < 1e-9 and abs(float(same.integrated_distance_map)) < 1e-9
+    # Every pelvis drifts +x by 1 cm a frame in the velocity channel: the integrated pelvis is f cm
+    # off at frame f, the other joints exact -> mean over (F frames, 22 joints), both persons alike.
+    delta = 0.01
+    biased = x.at[..., rep.VELOCITIES.start].add(delta)  # pelvis x velocity
+    terms = loss(rep.normalize(biased, stats))
+    hand = sum((f * delta) ** 2 for f in range(frames)) / (frames * 22)
+    assert float(terms.integrated) == pytest.approx(hand, rel=1e-3)
+    assert float(terms.integrated_distance_map) > 0 and float(terms.velocity) < 1e-9  # positions untouched
+    base = diffusion_loss(rep.normalize(biased, stats), target, t, stats)  # InterGen's weights: the term is off
+    assert float(terms.total) - float(base.total) == pytest.approx(2.0 * hand, rel=1e-3)
+    # A change of the position channel alone leaves the integrated terms at 0.
+    moved = loss(rep.normalize(x.at[..., rep.POSITIONS].add(0.05), stats))
+    assert abs(float(moved.integrated)) < 1e-9 and float(moved.distance_map) >= 0
+    # Frames from 4 on masked: a joint counts only while every frame up to it is real.
+    valid = jnp.zeros((2, 1, frames, 262)).at[:, :, :4].set(1.0)
+    masked = loss(rep.normalize(biased, stats), valid)
+    assert float(masked.integrated) == pytest.approx(sum((f * delta) ** 2 for f in range(4)) / (4 * 22), rel=1e-3)
+    # Diffusion steps above t_max: no geometric term, the integrated ones included.
+    late = diffusion_loss(rep.normalize(biased, stats), target, jnp.array([800, 900]), stats, LossWeights(integrated=2.0))
+    assert float(late.integrated) == 0.0
+
+
+def test_loss_weights_are_flags_recorded_in_the_config():
+    from mcia.cli import parse_config
+    from mcia.diffusion.losses import LossWeights
+    from mcia.diffusion.train import TrainConfig
+
+    config = parse_config(TrainConfig, ["--integrated", "10", "--integrated-distance-map", "3"])
+    assert config.loss == LossWeights(integrated=10.0, integrated_distance_map=3.0)
+    assert train_config_from_meta(dataclasses.asdict(config)).loss == config.loss
+    assert train_config_from_meta({}).loss == LossWeights()  # models trained before the field: InterGen's
+    with pytest.raises(ValueError, match="LossWeights: weights must be >= 0.*integrated"):
+        LossWeights(integrated=-1.0)

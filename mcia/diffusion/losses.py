@@ -1,8 +1,16 @@
-"""Training losses of the two-character model, InterGen's (docs/METHOD.md, "Losses").
+"""Training losses of the two-character model, InterGen's (docs/METHOD.md, "Losses"), and two
+terms on the motion as scenes decode it.
 
 All terms compare the predicted clean window with the true one. The geometric terms work on
 de-normalised positions (metres) and apply only to samples with diffusion step ``t <= t_max``
 (700), where the prediction is close enough to a body for geometry to mean something.
+
+InterGen's geometric terms all read the *position* channel. Scenes read a clip from its
+*velocity* channel, integrated from the last observed frame (``SamplerConfig.decode``), and
+that channel then gets only the feature MSE. The two ``integrated*`` terms train it as scenes
+use it: positions integrated from the predicted velocities, from the true first frame, compared
+with the true positions (joint error, and the two-person distance map). Both are off (weight 0)
+by default, which is InterGen's loss.
 """
 
 from __future__ import annotations
@@ -21,16 +29,25 @@ from mcia.data.skeleton import BONES, FOOT_JOINTS
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """InterGen's loss weights."""
+    """The loss terms' weights: InterGen's, and the integrated terms (off)."""
 
-    mse: float = 1.0
-    velocity: float = 30.0
-    bone_length: float = 10.0
-    foot_skating: float = 30.0
-    distance_map: float = 3.0
-    relative_facing: float = 0.01
-    distance_map_threshold_m: float = 1.0
-    t_max: int = 700
+    mse: float = 1.0  # the normalised features' MSE
+    velocity: float = 30.0  # the position channel's frame-to-frame differences (m^2)
+    bone_length: float = 10.0  # bone lengths of the position channel (m^2)
+    foot_skating: float = 30.0  # planted feet's speed in the position channel (m^2)
+    distance_map: float = 3.0  # two-person joint distance map of the position channel (m^2)
+    relative_facing: float = 0.01  # B's facing relative to A's, (cos, sin)
+    distance_map_threshold_m: float = 1.0  # distance-map entries count where the truth is closer
+    t_max: int = 700  # the geometric terms count for diffusion steps t <= t_max
+    # Positions integrated from the predicted velocities (what scenes decode) against the true
+    # positions: the joint error (m^2) and the distance map's (the same threshold). 0 = InterGen's.
+    integrated: float = 0.0
+    integrated_distance_map: float = 0.0
+
+    def __post_init__(self):
+        bad = {k: v for k, v in dataclasses.asdict(self).items() if v < 0}
+        if bad:
+            raise ValueError(f"LossWeights: weights must be >= 0, got {bad}")
 
 
 class LossTerms(NamedTuple):
@@ -41,6 +58,8 @@ class LossTerms(NamedTuple):
     foot_skating: jax.Array
     distance_map: jax.Array
     relative_facing: jax.Array
+    integrated: jax.Array
+    integrated_distance_map: jax.Array
 
 
 # NumPy, not jnp: nothing may touch JAX's backend at import (jax.distributed starts first).
@@ -64,6 +83,14 @@ def relative_facing(positions: jax.Array) -> jax.Array:
     return jnp.stack([cos, sin], axis=-1)
 
 
+def integrate(start: jax.Array, velocities: jax.Array) -> jax.Array:
+    """Positions from a start pose and per-frame velocities, ``p[0] = start``,
+    ``p[f] = start + v[0] + ... + v[f-1]``. ``start [..., J, 3]``, ``velocities [..., F, J, 3]``
+    -> ``[..., F, J, 3]`` (the last frame's velocity is not used)."""
+    steps = jnp.cumsum(velocities[..., :-1, :, :], axis=-3)
+    return jnp.concatenate([start[..., None, :, :], start[..., None, :, :] + steps], axis=-3)
+
+
 def _masked_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.sum(x * weight) / jnp.maximum(jnp.sum(weight), 1.0)
 
@@ -79,7 +106,8 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
       feature_mask: optional validity of the target's features, broadcastable to [B, 2, F, 262]
         ([262], or [B, 1, F, 262] for per-frame validity): 1 where the source has the feature.
         Masked features add nothing to the MSE; geometric terms skip joints whose positions are
-        masked (velocity, bones, feet, distance map) and frames where a person is masked (facing).
+        masked (velocity, bones, feet, distance map) and frames where a person is masked (facing);
+        the integrated terms skip a joint from its first masked frame on.
     """
     chex.assert_rank(pred, 4)
     chex.assert_equal_shape([pred, target])
@@ -117,6 +145,17 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
     face_w = jnp.broadcast_to((geom[:, None] * both_valid)[..., None], (pred.shape[0], pred.shape[2], 2))
     facing = _masked_mean((relative_facing(pos_p) - relative_facing(pos_t)) ** 2, face_w)
 
+    # The velocity channel as scenes read it: integrated from the true first frame. A joint's
+    # integrated frame f needs the velocities of frames 0..f-1, so it counts while all are real.
+    pos_i = integrate(pos_t[:, :, 0], rep.features_to_velocities(rep.denormalize(pred, stats)))
+    int_valid = pos_valid if feature_mask is None else jnp.cumprod(pos_valid, axis=2)  # [B, 2, F, 22]
+    integ = _masked_mean(jnp.sum((pos_i - pos_t) ** 2, axis=-1), g_frames[..., None] * int_valid)
+    dm_i = cross_distance_map(pos_i)
+    iv = int_valid[:, 0, :, :, None] * int_valid[:, 1, :, None, :]
+    int_dmap = _masked_mean((dm_i - dm_t) ** 2, (dm_t < weights.distance_map_threshold_m)
+                            * geom[:, None, None, None] * iv)
+
     total = (weights.mse * mse + weights.velocity * velocity + weights.bone_length * bone
-             + weights.foot_skating * foot + weights.distance_map * dmap + weights.relative_facing * facing)
-    return LossTerms(total, mse, velocity, bone, foot, dmap, facing)
+             + weights.foot_skating * foot + weights.distance_map * dmap + weights.relative_facing * facing
+             + weights.integrated * integ + weights.integrated_distance_map * int_dmap)
+    return LossTerms(total, mse, velocity, bone, foot, dmap, facing, integ, int_dmap)

@@ -170,6 +170,20 @@ def distilled_steps(model: TwoCharacterModel) -> int | None:
     return int(train_config["distill_steps"]) if train_config.get("distill_from") else None
 
 
+def recommended_solver(model: TwoCharacterModel) -> str | None:
+    """The solver ``model``'s file recommends (``meta["sampler"]["solver"]``, written by
+    ``experiments.ship_model --solver``); "ddim" for a distilled student (it learned DDIM's
+    jumps); else None."""
+    recorded = (model.meta.get("sampler") or {}).get("solver")
+    return recorded or ("ddim" if distilled_steps(model) is not None else None)
+
+
+def resolve_sampler(model: TwoCharacterModel, sampler: SamplerConfig) -> SamplerConfig:
+    """``sampler`` with a concrete solver for ``model``: "auto" becomes the model's recommended
+    solver (:func:`recommended_solver`), else DPM-Solver++(2M); an explicit solver stays."""
+    return sampler.resolved(recommended_solver(model))
+
+
 def warn_step_mismatch(model: TwoCharacterModel, sampler: SamplerConfig, where: str | Path = "model",
                        what: str = "sampled", hint: str = "") -> bool:
     """Print a warning (and return True) when a distilled student is sampled on another grid than
@@ -179,6 +193,7 @@ def warn_step_mismatch(model: TwoCharacterModel, sampler: SamplerConfig, where: 
     ``what`` names the use ("sampled", "a scene's first clip sampled"); ``hint`` the flags that
     would match (default: ``--ddim-steps S --ddim-spacing linspace --ddim-solver ddim``)."""
     steps = distilled_steps(model)
+    sampler = resolve_sampler(model, sampler)  # "auto" samples a student with DDIM
     if steps is None or (steps == sampler.num_steps and sampler.timestep_spacing == "linspace"
                          and sampler.solver == "ddim"):
         return False

@@ -61,8 +61,10 @@ class SamplerConfig:
     # The update from one step to the next: "ddim" (first order, schedule.ddim_step; InterGen's) or
     # "dpmpp_2m" (DPM-Solver++(2M), schedule.dpmpp_2m_step: second order from the previous step's x0,
     # the same one network call a step; deterministic, so it needs eta 0). Measured in scenes at 4
-    # steps (docs/DECISIONS.md): FID_g's excess over the paper's configuration +3.7 -> +1.5
-    solver: Literal["ddim", "dpmpp_2m"] = dataclasses.field(default="dpmpp_2m", metadata={"flag": "ddim-solver"})
+    # steps (docs/DECISIONS.md): FID_g's excess over the paper's configuration +3.7 -> +1.5.
+    # "auto": the solver the model's file recommends (its meta "sampler"; the fighting model's is
+    # ddim, which 2M overshoots), else dpmpp_2m (ddim with eta > 0); see SamplerConfig.resolved
+    solver: Literal["auto", "ddim", "dpmpp_2m"] = dataclasses.field(default="auto", metadata={"flag": "ddim-solver"})
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
     eta: float = 0.0  # DDIM stochasticity (solver "ddim" only); 0 = deterministic given the initial noise
     # Feed the observed entries to the network clean (not noised) at every step, as models trained
@@ -96,11 +98,23 @@ class SamplerConfig:
             raise ValueError(f"SamplerConfig.timestep_spacing must be one of {DDIM_SPACINGS}, got {self.timestep_spacing!r}")
         if self.eta < 0.0:
             raise ValueError(f"SamplerConfig: eta must be >= 0, got {self.eta}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"SamplerConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
-        if self.solver != "ddim" and self.eta != 0.0:
+        if self.solver not in ("auto",) + SOLVERS:
+            raise ValueError(f"SamplerConfig.solver must be one of {('auto',) + SOLVERS}, got {self.solver!r}")
+        if self.solver == "dpmpp_2m" and self.eta != 0.0:
             raise ValueError(f"SamplerConfig: solver {self.solver!r} is deterministic; it needs eta 0, got {self.eta} "
                              "(a stochastic DDIM chain: --ddim-solver ddim)")
+
+    def resolved(self, recommended: str | None = None) -> "SamplerConfig":
+        """This config with a concrete solver: an explicit one stays; "auto" becomes ``recommended``
+        (a model's, ``pretrained.recommended_solver``) when given, else "dpmpp_2m" ("ddim" when
+        ``eta > 0``, the only solver that takes it). Raises ValueError for an unknown
+        ``recommended`` or one that cannot take this ``eta``."""
+        if self.solver != "auto":
+            return self
+        if recommended is not None and recommended not in SOLVERS:
+            raise ValueError(f"a recommended solver must be one of {SOLVERS}, got {recommended!r}")
+        default = "ddim" if self.eta > 0.0 else "dpmpp_2m"
+        return dataclasses.replace(self, solver=recommended or default)
 
 
 def predict_x0(
@@ -348,7 +362,7 @@ def denoise_step(
         x0 = align(x0)
     if guide_batch is not None:
         x0 = guide_batch(x0)
-    if config.solver == "dpmpp_2m":
+    if config.resolved().solver == "dpmpp_2m":
         if x0_last is None:
             x0_last, t_last = x0, -1
         return dpmpp_2m_step(schedule, x_t, x0, x0_last, t, t_prev, t_last), x0

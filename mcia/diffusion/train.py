@@ -40,6 +40,7 @@ class TrainConfig:
     model: DenoiserConfig = dataclasses.field(default=DenoiserConfig(), metadata={
         "omit": ("feature_dim", "max_frames", "num_motion_types")})
     motion_type: str = "salsa"  # name of the data's motion type (the SBU loader's: fighting)
+    loss: LossWeights = LossWeights()  # the loss terms' weights (mcia/diffusion/losses.py)
     # optimisation
     steps: int = dataclasses.field(default=20000, metadata={"flag": "train-steps", "aliases": ("steps",)})
     batch_size: int = 32  # windows per step
@@ -141,7 +142,6 @@ def make_train_step(
     model: InteractionDenoiser,
     schedule: Schedule,
     stats: rep.NormStats,
-    weights: LossWeights = LossWeights(),
     motion_type: int = 0,
     null_type: int = 1,
     teacher: tuple[TeacherFn, Any] | None = None,
@@ -158,7 +158,7 @@ def make_train_step(
 
     def loss_fn(params, x_t, t, target, types, dropout_key, mask):
         pred = model.apply(params, x_t, t, types, deterministic=False, rngs={"dropout": dropout_key})
-        terms = diffusion_loss(pred, target, t, stats, weights, mask)
+        terms = diffusion_loss(pred, target, t, stats, config.loss, mask)
         return terms.total, terms
 
     @jax.jit
@@ -227,7 +227,6 @@ def make_eval_loss(
     model: InteractionDenoiser,
     schedule: Schedule,
     stats: rep.NormStats,
-    weights: LossWeights = LossWeights(),
     motion_type: int = 0,
     teacher: tuple[TeacherFn, Any] | None = None,
 ):
@@ -253,7 +252,7 @@ def make_eval_loss(
                                            jnp.arange(n) % config.distill_steps, noise, types, config.distill_steps,
                                            config.distill_substeps)
         pred = model.apply(params, x_t, t, types, deterministic=True)
-        return diffusion_loss(pred, target, t, stats, weights, loss_mask(frame_valid, feature_valid))
+        return diffusion_loss(pred, target, t, stats, config.loss, loss_mask(frame_valid, feature_valid))
 
     teacher_params = None if teacher is None else teacher[1]
     return lambda params, data, key, frame_valid=None, feature_valid=None: eval_loss(
@@ -261,7 +260,7 @@ def make_eval_loss(
 
 
 CSV_FIELDS = ["step", "loss", "mse", "velocity", "bone_length", "foot_skating", "distance_map",
-              "relative_facing", "val_loss", "val_mse", "lr", "seconds"]
+              "relative_facing", "integrated", "integrated_distance_map", "val_loss", "val_mse", "lr", "seconds"]
 
 
 def _read_log(path: Path, upto_step: int) -> list[dict]:
@@ -363,6 +362,7 @@ def _log_row(step: int, terms: list[LossTerms], lr: float, seconds: float) -> di
     return {"step": step, "loss": mean.total, "mse": mean.mse, "velocity": mean.velocity,
             "bone_length": mean.bone_length, "foot_skating": mean.foot_skating,
             "distance_map": mean.distance_map, "relative_facing": mean.relative_facing,
+            "integrated": mean.integrated, "integrated_distance_map": mean.integrated_distance_map,
             "val_loss": "", "val_mse": "", "lr": lr, "seconds": round(seconds, 2)}
 
 
@@ -398,15 +398,15 @@ def load_teacher(config: TrainConfig, stats: rep.NormStats, motion_types: tuple[
     return DenoiserApply(teacher.config), teacher.params
 
 
-def _compiled_steps(config: TrainConfig, model: InteractionDenoiser, stats: rep.NormStats, weights: LossWeights,
+def _compiled_steps(config: TrainConfig, model: InteractionDenoiser, stats: rep.NormStats,
                     motion_types: tuple[str, ...]):
     """-> (train step, validation loss) for the run's motion type (the null type is the last row);
     distillation steps when ``config.distill_from`` names a teacher."""
     schedule = cosine_schedule(config.diffusion_steps)
     motion_index = motion_types.index(config.motion_type)
     teacher = load_teacher(config, stats, motion_types) if config.distill_from else None
-    return (make_train_step(config, model, schedule, stats, weights, motion_index, len(motion_types), teacher),
-            make_eval_loss(config, model, schedule, stats, weights, motion_index, teacher))
+    return (make_train_step(config, model, schedule, stats, motion_index, len(motion_types), teacher),
+            make_eval_loss(config, model, schedule, stats, motion_index, teacher))
 
 
 def _validation(eval_fn, state: TrainState, data: _Data) -> dict:
@@ -423,7 +423,7 @@ def _nan_stop(step: int, config: TrainConfig, loss: float, saved_step: int | Non
 
 def train(config: TrainConfig, train_data: np.ndarray, val_data: np.ndarray, stats: rep.NormStats,
           motion_types: tuple[str, ...] = ("salsa",), extra_meta: dict | None = None, progress: bool = True,
-          weights: LossWeights = LossWeights(), train_valid: np.ndarray | None = None,
+          train_valid: np.ndarray | None = None,
           val_valid: np.ndarray | None = None, feature_valid: np.ndarray | None = None) -> dict:
     """Train (or resume) in ``config.out``; returns the final record.
 
@@ -440,7 +440,7 @@ def train(config: TrainConfig, train_data: np.ndarray, val_data: np.ndarray, sta
     model = InteractionDenoiser(config.denoiser_config(len(motion_types)))
     stats = rep.NormStats(jnp.asarray(stats.mean, jnp.float32), jnp.asarray(stats.std, jnp.float32))
     state, rows = resume_or_init(config, model, out)
-    step_fn, eval_fn = _compiled_steps(config, model, stats, weights, motion_types)
+    step_fn, eval_fn = _compiled_steps(config, model, stats, motion_types)
     data = _device_data(config, train_data, val_data, train_valid, val_valid, feature_valid)
     meta = {"model": dataclasses.asdict(model.config), "train_config": dataclasses.asdict(config),
             "motion_types": list(motion_types), **(extra_meta or {})}

@@ -25,11 +25,13 @@ def window_metrics(positions: jax.Array, references: jax.Array, start: int = 0) 
     """Scores of windows ``[N, 2, F, 22, 3]`` on frames ``start:`` (jerk and skating also see the
     3 and 1 frames before ``start``). references ``[K, 21]``: candidate skeletons.
 
-    Returns pooled scalars (``foot_skating`` pooled over all contacts) and per-frame hip
-    distances ``[N, F - start]``.
+    Returns pooled scalars (``foot_skating`` pooled over all contacts; ``partner_drift_m``, the
+    mean change of the partner hip distance from frame ``start - 1``, the last observed one, or
+    0 to the last frame) and per-frame hip distances ``[N, F - start]``.
     """
     frames = positions.shape[2]
-    hip = mm.partner_hip_distance(positions[:, :, start:])  # [N, F']
+    hip_all = mm.partner_hip_distance(positions)  # [N, F]
+    hip = hip_all[:, start:]  # [N, F']
     slide, contact = mm.foot_slides(positions[:, :, max(start - 1, 0):])
     errors = jnp.stack([mm.bone_length_error(positions[:, :, start:], r) for r in references])  # [K, N, 2]
     jerk = mm.mean_jerk(positions[:, :, max(min(start - 3, frames - 4), 0):])  # [N, 2]
@@ -40,6 +42,7 @@ def window_metrics(positions: jax.Array, references: jax.Array, start: int = 0) 
         "penetration_share": jnp.mean(hip < mm.PENETRATION_THRESHOLD_M),
         "median_partner_hip_distance_m": jnp.median(hip),
         "mean_jerk": jnp.mean(jerk),
+        "partner_drift_m": jnp.mean(hip_all[:, -1] - hip_all[:, max(start - 1, 0)]),
         "hip_distance": hip,
     }
 

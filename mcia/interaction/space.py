@@ -86,7 +86,7 @@ class SpaceConfig:
         """The step counts and solver for a table's notes: "4 DPM-Solver++(2M) steps (a scene's first
         clip 20)"."""
         first = self.first_clip_sampler.num_steps
-        steps = f"{self.sampler.num_steps} {smp.SOLVER_LABELS[self.sampler.solver]} steps"
+        steps = f"{self.sampler.num_steps} {smp.SOLVER_LABELS[self.sampler.resolved().solver]} steps"
         return steps + (f" (a scene's first clip {first})" if first != self.sampler.num_steps else "")
 
     @property
@@ -95,6 +95,15 @@ class SpaceConfig:
         if not self.first_clip_steps:
             return self.sampler
         return dataclasses.replace(self.sampler, num_steps=self.first_clip_steps)
+
+
+def for_model(model: pretrained.TwoCharacterModel, space: SpaceConfig, where: str = "model") -> SpaceConfig:
+    """``space`` as ``model`` is sampled with: its solver resolved (``pretrained.resolve_sampler``:
+    "auto" becomes the model's recommended one), after warning where a distilled student would
+    be sampled off its grid (:func:`warn_student_grid`)."""
+    resolved = dataclasses.replace(space, sampler=pretrained.resolve_sampler(model, space.sampler))
+    warn_student_grid(model, resolved, where)
+    return resolved
 
 
 def warn_student_grid(model: pretrained.TwoCharacterModel, space: SpaceConfig, where: str = "model") -> bool:

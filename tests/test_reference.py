@@ -39,10 +39,10 @@ def test_reference_round_trips_and_a_changed_statistic_is_named(windows, tmp_pat
     changed = dict(loaded, data_mean_jerk=loaded["data_mean_jerk"] * 1.1)
     with pytest.raises(ValueError, match="data_mean_jerk differs"):
         REF.check_reference(changed, ref)
-    floor = "floor_FID_k"  # a floor FID is checked to 1e-2 of itself (a difference of traces), not 1e-3
-    REF.check_reference(dict(loaded, **{floor: loaded[floor] * 1.005}), ref)
+    floor = "floor_FID_k"  # a floor FID is checked to 5e-2 of itself (a difference of traces), not 1e-3
+    REF.check_reference(dict(loaded, **{floor: loaded[floor] * 1.03}), ref)
     with pytest.raises(ValueError, match=f"{floor} differs"):
-        REF.check_reference(dict(loaded, **{floor: loaded[floor] * 1.05}), ref)
+        REF.check_reference(dict(loaded, **{floor: loaded[floor] * 1.10}), ref)
 
 
 def test_missing_or_foreign_reference_is_a_clear_error(tmp_path):

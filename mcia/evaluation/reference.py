@@ -28,9 +28,11 @@ FLOOR_KEYS = tuple(f"floor_FID_{k[0]}" for k in R.FEATURE_SETS)  # the FID floor
 SCALARS = ("data_mean_jerk", "body_scale", "data_pfc", "data_foot_skating", "data_partner_contact_share",
            "data_partner_contact_mean_m", "data_partner_hip_distance_m", *FLOOR_KEYS)
 # A floor FID is a small difference of large traces (tr A + tr B - 2 tr sqrt(AB) of two halves of
-# one set), so the float32 features' rounding on another CPU moves it by a few 1e-3 of itself
-# (measured: floor_FID_k 0.0057 of 1.67) while the Gaussians agree to 1e-3: checked this much looser.
-FLOOR_RTOL_FACTOR = 10
+# one set), so the float32 features' rounding on another CPU moves it by up to a few 1e-2 of itself
+# while the Gaussians agree to 1e-6 (measured, the shipped files computed on an Intel Xeon: on
+# another Xeon floor_FID_k moved by 0.0057 of 1.67; on an AMD EPYC by -0.038 (-2.3 %), the salsa
+# model's other floors by <= 4e-4, the fighting model's floor_FID_k by -0.7 %): checked this much looser.
+FLOOR_RTOL_FACTOR = 50
 
 
 def reference_path(model_path: str | Path) -> Path:

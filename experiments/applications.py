@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
             row["motion_type"] = fighting.motion_types[0]
             rows.append(row)
             notes.append(f"transfer_fighting: the salsa-trained planner unchanged on `{path.name}` "
-                         f"({fighting.motion_types[0]}); AUJ, FIDs and contact radii against the SBU reference "
+                         f"({fighting.motion_types[0]}; {f_space.steps_label}, the model's own solver); AUJ, FIDs and contact radii against the SBU reference "
                          f"({f_where}; mean jerk {f_jerk:.4f}). "
                          "SBU Kinect data: research use only, cite Yun et al., CVPR Workshops (HAU3D) 2012.")
         r = rows[-1]

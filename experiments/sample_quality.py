@@ -48,7 +48,7 @@ from mcia.diffusion.sampler import SamplerConfig
 from mcia.evaluation import motion_metrics as mm
 from mcia.evaluation import realism
 from mcia.evaluation import seams
-from mcia.evaluation.held_out import held_out_windows, median_skeletons, window_metrics
+from mcia.evaluation.held_out import held_out_windows, median_skeletons, partner_drift, window_metrics
 from mcia.interaction.space import SpaceConfig
 
 SPACING_M = 3.0  # samples side by side in the animation
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> dict:
     references = jnp.asarray(median_skeletons(data_positions))
     data = {k: np.asarray(v) for k, v in window_metrics(jnp.asarray(data_positions), references, 0).items()}
     # The data's drift over the frames the inpainted samples generate (the other data scores: every frame).
-    data_drift = float(window_metrics(jnp.asarray(data_positions), references, h)["partner_drift_m"])
+    data_drift = float(partner_drift(jnp.asarray(data["hip_distance"]), h))
     kinds, timing = {}, {}
     for name, mask in masks.items():
         key, obs = inputs[name]

@@ -115,8 +115,9 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
     valid = jnp.ones_like(target) if feature_mask is None else jnp.broadcast_to(feature_mask, target.shape)
     mse = _masked_mean((pred - target) ** 2, valid)
 
-    pos_p = rep.features_to_positions(rep.denormalize(pred, stats))  # [B, 2, F, 22, 3]
-    pos_t = rep.features_to_positions(rep.denormalize(target, stats))
+    raw_p, raw_t = rep.denormalize(pred, stats), rep.denormalize(target, stats)
+    pos_p = rep.features_to_positions(raw_p)  # [B, 2, F, 22, 3]
+    pos_t = rep.features_to_positions(raw_t)
     geom = (t <= weights.t_max).astype(pred.dtype)  # [B]
     g_frames = geom[:, None, None]  # broadcast over persons, frames
     pos_valid = valid[..., rep.POSITIONS].reshape(pos_t.shape).min(axis=-1)  # [B, 2, F, 22]
@@ -130,7 +131,7 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
     bone = _masked_mean((rep.bone_lengths(pos_p) - rep.bone_lengths(pos_t)) ** 2, bone_w)
 
     # Foot skating: predicted foot velocity where the true window says the foot is planted.
-    contact = rep.denormalize(target, stats)[..., rep.CONTACTS][:, :, :-1] > 0.5  # [B, 2, F-1, 4]
+    contact = raw_t[..., rep.CONTACTS][:, :, :-1] > 0.5  # [B, 2, F-1, 4]
     foot_vel = vel_p[:, :, :, FOOT_JOINTS]  # [B, 2, F-1, 4, 3]
     foot_w = contact * g_frames[..., None] * pos_valid[:, :, 1:, FOOT_JOINTS]
     foot = _masked_mean(jnp.sum(foot_vel**2, axis=-1), foot_w)
@@ -147,7 +148,7 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
 
     # The velocity channel as scenes read it: integrated from the true first frame. A joint's
     # integrated frame f needs the velocities of frames 0..f-1, so it counts while all are real.
-    pos_i = integrate(pos_t[:, :, 0], rep.features_to_velocities(rep.denormalize(pred, stats)))
+    pos_i = integrate(pos_t[:, :, 0], rep.features_to_velocities(raw_p))
     int_valid = pos_valid if feature_mask is None else jnp.cumprod(pos_valid, axis=2)  # [B, 2, F, 22]
     integ = _masked_mean(jnp.sum((pos_i - pos_t) ** 2, axis=-1), g_frames[..., None] * int_valid)
     dm_i = cross_distance_map(pos_i)

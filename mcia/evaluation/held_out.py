@@ -20,6 +20,12 @@ from mcia.diffusion.train import train_config_from_meta
 from mcia.evaluation import motion_metrics as mm
 
 
+def partner_drift(hip: jax.Array, start: int = 0) -> jax.Array:
+    """Mean change of per-frame partner hip distances ``hip [N, F]`` from frame ``start - 1`` (the
+    last observed one; 0 when ``start`` is 0) to the last frame -> scalar (m)."""
+    return jnp.mean(hip[:, -1] - hip[:, max(start - 1, 0)])
+
+
 @partial(jax.jit, static_argnames="start")
 def window_metrics(positions: jax.Array, references: jax.Array, start: int = 0) -> dict:
     """Scores of windows ``[N, 2, F, 22, 3]`` on frames ``start:`` (jerk and skating also see the
@@ -42,7 +48,7 @@ def window_metrics(positions: jax.Array, references: jax.Array, start: int = 0) 
         "penetration_share": jnp.mean(hip < mm.PENETRATION_THRESHOLD_M),
         "median_partner_hip_distance_m": jnp.median(hip),
         "mean_jerk": jnp.mean(jerk),
-        "partner_drift_m": jnp.mean(hip_all[:, -1] - hip_all[:, max(start - 1, 0)]),
+        "partner_drift_m": partner_drift(hip_all, start),
         "hip_distance": hip,
     }
 
@@ -79,4 +85,4 @@ def held_out_windows(meta: dict, data: str = "", cache: str = "data") -> tuple[n
                   "test_windows": len(test)}
 
 
-__all__ = ["held_out_windows", "median_skeletons", "model_dataset", "window_metrics"]
+__all__ = ["held_out_windows", "median_skeletons", "model_dataset", "partner_drift", "window_metrics"]

@@ -326,6 +326,39 @@ def test_classifier_free_guidance_combines_conditional_and_null():
         sample(denoise, jax.random.PRNGKey(0), observed, mask, config, 1)
 
 
+def test_prefix_guidance_combines_the_clean_and_the_noisy_prefix():
+    """A linear denoiser (half its input, half the mean of the first h frames): the chain is then
+    affine in each step's x0, so with the first step guided on the prefix the sample is affine
+    in the scale (x(w) = x(0) + w (x(1) − x(0))), w = 1 is the plain chain, w = 0 the chain that
+    does not see the prefix clean at that step, prefix_cfg_steps picks the guided steps, and an
+    unconditional window (mask 0) does not change."""
+    h = 4
+    observed, mask = _window(observed_frames=h)
+    observed = observed + 2.0  # a prefix unlike the noise, so that seeing it clean matters
+
+    def denoise(x, t, c):
+        return 0.5 * x + 0.5 * jnp.mean(x[:, :, :h], axis=(2, 3), keepdims=True)
+
+    def draw(scale, steps=1, m=mask, solver="ddim"):
+        config = SamplerConfig(num_steps=4, decode="positions", solver=solver, prefix_cfg_scale=scale,
+                               prefix_cfg_steps=steps)
+        return np.asarray(jax.jit(lambda k: sample(denoise, k, observed, m, config, 0))(jax.random.PRNGKey(3)))
+
+    for solver in ("ddim", "dpmpp_2m"):
+        x0, x1, x3 = (draw(w, solver=solver) for w in (0.0, 1.0, 3.0))
+        np.testing.assert_allclose(x1, draw(1.0, steps=0, solver=solver), rtol=1e-6)
+        np.testing.assert_allclose(x3, x0 + 3.0 * (x1 - x0), rtol=1e-4, atol=1e-5)
+        assert np.abs(x3 - x1)[:, h:].mean() > 1e-2, "the scale changed nothing: the test would be vacuous"
+        np.testing.assert_array_equal(x3[:, :h], np.asarray(observed[:, :h]))  # observed frames kept exactly
+    assert np.abs(draw(3.0, steps=2) - draw(3.0)).mean() > 1e-2  # the second step guided too
+    # No prefix: both branches see the same input.
+    np.testing.assert_allclose(draw(3.0, m=0.0 * mask), draw(1.0, m=0.0 * mask), rtol=1e-6)
+    with pytest.raises(ValueError, match="prefix_cfg_steps"):
+        SamplerConfig(num_steps=4, prefix_cfg_steps=5)
+    with pytest.raises(ValueError, match="clean_observed"):
+        SamplerConfig(prefix_cfg_scale=2.0, clean_observed=False)
+
+
 @pytest.mark.parametrize("solver", ["ddim", "dpmpp_2m"])
 @pytest.mark.parametrize("spacing", ["linspace", "trailing"])
 def test_sampler_matches_ddim_on_gaussian_data(schedule, spacing, solver):

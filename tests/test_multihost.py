@@ -38,6 +38,10 @@ PEER_TIMEOUT_S = 10  # MCIA_PEER_TIMEOUT of the children: a silent peer is dead 
 # process on a Sapphire Rapids core, ~150 on an AVX2 EPYC core (the three workers took 327 s in a
 # full suite there); generous, because the cores are shared (CI, other jobs).
 RUN_TIMEOUT_S = 900
+# Every child compiles with XLA's backend (LLVM) optimisation off: the workers are mostly compiling,
+# and a one-process worker took 97 s (149 CPU s) with the defaults, 63 s (80 CPU s) with this, on the
+# EPYC; the file 189 s -> 169 s there. Every run (both sides of each comparison) uses the same flags.
+CHILD_XLA_FLAGS = "--xla_backend_optimization_level=0"
 TRAINING_BAR = re.compile(r"(^|\r)ppo:\s+\d+%", re.M)  # experiments.ppo's progress bar (tqdm), once training starts
 KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this after a process is killed
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
@@ -64,7 +68,7 @@ def _env(devices: int, port: int | None = None, process_id: int | None = None, c
     env = {k: v for k, v in os.environ.items() if k not in FOREIGN_VARS}
     if cache is not None:  # the killed run reuses the two-process run's programs (process 0 writes the cache)
         env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices} {CHILD_XLA_FLAGS}",
                MCIA_PEER_TIMEOUT=str(PEER_TIMEOUT_S), PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(HERE.parent), env.get("PYTHONPATH", "")])
     if port is not None:

@@ -66,6 +66,12 @@ class SamplerConfig:
     # ddim, which 2M overshoots), else dpmpp_2m (ddim with eta > 0); see SamplerConfig.resolved
     solver: Literal["auto", "ddim", "dpmpp_2m"] = dataclasses.field(default="auto", metadata={"flag": "ddim-solver"})
     cfg_scale: float = 1.0  # classifier-free guidance; 1 = conditional model only (one network call)
+    # Classifier-free guidance on the observed prefix, on the chain's first prefix_cfg_steps steps:
+    # x0 = x0_u + w (x0_c − x0_u), x0_c seeing the observed entries clean (clean_observed), x0_u the
+    # chain's x_t as it is, which at the first step (t = 999) is noise: the prefix unseen. A model
+    # trained with prefix_prob < 1 is both. Batched into one network call of 2B on those steps; 1 = off.
+    prefix_cfg_scale: float = 1.0
+    prefix_cfg_steps: int = 1  # how many of the chain's first steps prefix_cfg_scale guides
     eta: float = 0.0  # DDIM stochasticity (solver "ddim" only); 0 = deterministic given the initial noise
     # Feed the observed entries to the network clean (not noised) at every step, as models trained
     # with observed-prefix conditioning (TrainConfig.prefix_prob > 0) saw them. False is plain
@@ -100,6 +106,14 @@ class SamplerConfig:
             raise ValueError(f"SamplerConfig: eta must be >= 0, got {self.eta}")
         if self.solver not in ("auto",) + SOLVERS:
             raise ValueError(f"SamplerConfig.solver must be one of {('auto',) + SOLVERS}, got {self.solver!r}")
+        if self.prefix_cfg_scale < 0.0:
+            raise ValueError(f"SamplerConfig: prefix_cfg_scale must be >= 0, got {self.prefix_cfg_scale}")
+        if not 0 <= self.prefix_cfg_steps <= self.num_steps:
+            raise ValueError(f"SamplerConfig: prefix_cfg_steps must lie in [0, num_steps = {self.num_steps}], "
+                             f"got {self.prefix_cfg_steps}")
+        if self.prefix_cfg_scale != 1.0 and not self.clean_observed:
+            raise ValueError("SamplerConfig: prefix_cfg_scale != 1 needs clean_observed (the conditional branch "
+                             "sees the prefix clean; without it both branches are the same)")
         if self.solver == "dpmpp_2m" and self.eta != 0.0:
             raise ValueError(f"SamplerConfig: solver {self.solver!r} is deterministic; it needs eta 0, got {self.eta} "
                              "(a stochastic DDIM chain: --ddim-solver ddim)")
@@ -344,10 +358,12 @@ def denoise_step(
     align: Callable[[jnp.ndarray], jnp.ndarray] | None = None,
     x0_last: jnp.ndarray | None = None,
     t_last: jnp.ndarray | int = -1,
+    prefix_cfg: jnp.ndarray | bool = False,
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """One step of Algorithm 1 for a batch of windows: predict x0 (one network call for the
-    batch), inpaint, align, guide, then the solver's update (``config.solver``: DDIM, or
-    DPM-Solver++(2M) from this x0 and the previous step's).
+    batch; with ``prefix_cfg`` true and ``config.prefix_cfg_scale != 1``, guided on the prefix by
+    :func:`prefix_guided_x0`), inpaint, align, guide, then the solver's update (``config.solver``:
+    DDIM, or DPM-Solver++(2M) from this x0 and the previous step's).
 
     x_t, observed, mask: ``[B, 2, F, 262]``; t, t_prev int scalars, or ``[B]`` (``t_prev < 0``: the
     last step); motion_type ``[B]``; guide_batch: ``x0 [B, ...] -> guided x0`` (e.g. each window
@@ -357,7 +373,14 @@ def denoise_step(
     a DDIM update). -> (x_{t_prev}, x0) ``[B, 2, F, 262]``.
     """
     x_in = inpaint(x_t, observed, mask) if config.clean_observed else x_t
-    x0 = inpaint(predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type), observed, mask)
+    plain = lambda: predict_x0(denoise_fn, x_in, t, motion_type, config.cfg_scale, null_motion_type)  # noqa: E731
+    if config.prefix_cfg_scale != 1.0 and config.prefix_cfg_steps > 0:
+        guided = lambda: prefix_guided_x0(denoise_fn, x_in, x_t, t, motion_type, config.prefix_cfg_scale,  # noqa: E731
+                                          config.cfg_scale, null_motion_type)
+        x0 = jax.lax.cond(jnp.asarray(prefix_cfg, bool), guided, plain)
+    else:
+        x0 = plain()
+    x0 = inpaint(x0, observed, mask)
     if align is not None:
         x0 = align(x0)
     if guide_batch is not None:
@@ -368,6 +391,23 @@ def denoise_step(
         return dpmpp_2m_step(schedule, x_t, x0, x0_last, t, t_prev, t_last), x0
     noise = window_noise(key, x_t.shape) if config.eta > 0.0 else None
     return ddim_step(schedule, x_t, x0, t, t_prev, config.eta, noise), x0
+
+
+def prefix_guided_x0(denoise_fn: DenoiseFn, x_clean: jnp.ndarray, x_t: jnp.ndarray, t: jnp.ndarray,
+                     motion_type: jnp.ndarray, scale: float, cfg_scale: float = 1.0,
+                     null_motion_type: int | None = None) -> jnp.ndarray:
+    """Classifier-free guidance on the observed prefix: ``x0_u + scale · (x0_c − x0_u)`` with
+    ``x0_c`` predicted from ``x_clean`` (the observed entries clean) and ``x0_u`` from ``x_t`` (as
+    the chain carries them), both from one :func:`predict_x0` on a batch of 2B. x_clean, x_t:
+    ``[B, 2, F, 262]``; t, motion_type: scalars or ``[B]``. -> ``[B, 2, F, 262]``."""
+    chex.assert_equal_shape([x_clean, x_t])
+    b = x_t.shape[0]
+    tt = jnp.broadcast_to(jnp.asarray(t, jnp.int32), (b,))
+    types = jnp.broadcast_to(jnp.asarray(motion_type, jnp.int32), (b,))
+    both = predict_x0(denoise_fn, jnp.concatenate([x_clean, x_t]), jnp.concatenate([tt, tt]),
+                      jnp.concatenate([types, types]), cfg_scale, null_motion_type)
+    x0_c, x0_u = both[:b], both[b:]
+    return x0_u + scale * (x0_c - x0_u)
 
 
 def window_noise(key: jax.Array, shape: tuple[int, ...]) -> jnp.ndarray:
@@ -408,13 +448,14 @@ def denoise_loop(denoise_fn: DenoiseFn, schedule: Schedule, config: SamplerConfi
     else:
         noise_key, step_key = jax.random.split(key)
         step_keys = jax.random.split(step_key, config.num_steps)
-    steps = (jnp.asarray(timesteps), jnp.asarray(previous), jnp.asarray(last), step_keys)
+    prefix_cfg = np.arange(config.num_steps) < config.prefix_cfg_steps  # the steps guided on the prefix
+    steps = (jnp.asarray(timesteps), jnp.asarray(previous), jnp.asarray(last), step_keys, jnp.asarray(prefix_cfg))
 
     def step(carry, inputs):
         x_t, x0_last = carry
-        t, t_prev, t_last, k = inputs
+        t, t_prev, t_last, k, guided = inputs
         x_prev, x0 = denoise_step(denoise_fn, schedule, config, x_t, t, t_prev, k, observed, mask, motion_type,
-                                  null_motion_type, guide_batch, align, x0_last, t_last)
+                                  null_motion_type, guide_batch, align, x0_last, t_last, guided)
         return (x_prev, x0), None
 
     x_start = window_noise(noise_key, observed.shape)

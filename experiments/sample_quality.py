@@ -259,6 +259,7 @@ def main(argv: list[str] | None = None) -> dict:
         "ddim_spacing": sampler.timestep_spacing,
         "solver": sampler.solver,
         "cfg_scale": sampler.cfg_scale,
+        "prefix_cfg": [sampler.prefix_cfg_scale, sampler.prefix_cfg_steps],  # scale, guided steps
         "model_step": meta.get("step"),
         "sampling_seconds": timing,
         "seconds": round(time.time() - start_time, 1),

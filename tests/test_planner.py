@@ -494,7 +494,12 @@ def test_chunks_equal_train_and_checkpoint_resumes_identically(trainer, trained,
     # ``step``; starting from plain arrays too keeps every chunk call on one compiled program.
     first, m1 = chunk(jax.device_get(init(KEY)), 1)
     second, m2 = chunk(first, 1)
-    assert_trees_close(second, runner, rtol=1e-5, atol=1e-6)
+    # Two programs (one chunk of two updates, two of one) round differently. A parameter whose
+    # gradient is round-off (a bias near 0) is moved by Adam's normalised step of that round-off:
+    # on an AMD EPYC one such leaf came out -1.3e-7 against -1.65e-6. atol 1e-5 is still far below
+    # one Adam step (about the learning rate, PPOConfig.lr 3e-3 at the start of the anneal), so a
+    # chunk that trained differently fails.
+    assert_trees_close(second, runner, rtol=1e-5, atol=1e-5)
     assert_trees_close(jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), m1, m2), metrics,
                        rtol=1e-5, atol=1e-6)
     # Save after the first chunk, load into a fresh runner's structure, continue.

@@ -48,7 +48,9 @@ MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", 
               "--eval-episodes", "2", "--ddim-steps", "1", "--first-clip-steps", "0", "--bank-size", "2", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16", "--layers", "1", "--observed", "4", "--new", "6", "--seam-blend", "6",
               "--order", "parallel", "--no-anneal-lr",  # no schedule: --num-updates does not change the program
-              "--actions", "all"]  # every planner parameter matters (see test_sharding's PPO check)
+              "--actions", "all",  # every planner parameter matters (see test_sharding's PPO check)
+              "--reach-m", "0"]  # the tiny random model's dancers wander metres apart: with the limit no unit re-groups
+REACH_M = 0.0  # the scene and the evaluation of the worker likewise
 TIMING_KEYS = {"eval_seconds", "train_seconds", "compile_seconds", "seconds_per_update", "total_seconds"}
 # Launcher variables of the machine running the tests must not leak into the children.
 FOREIGN_VARS = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "NUM_PROCESSES",
@@ -240,6 +242,7 @@ def test_ppo_two_processes_equal_one_process(runs):
     for k in [k for k in keys if k.startswith("result/")]:
         np.testing.assert_array_equal(p1[k], p0[k], err_msg=k)
     assert float(one["adam_first_moment_max"]) > 0.0, "no gradient reached the planner: the comparison is vacuous"
+    assert float(one["result/random_regroup_share"]) > 0.0, "no unit re-grouped: the policies' returns are all one"
 
 
 def test_only_process_0_writes(runs):
@@ -255,6 +258,7 @@ def test_scene_two_processes_equal_one_process(runs):
     keys = [k for k in one if k.startswith("scene/")]
     assert "scene/positions" in keys and one["scene/positions"].shape[1] == 8  # [clips, characters, ...]
     assert np.abs(one["scene/positions"]).max() > 0.1, "no motion: the comparison would be vacuous"
+    assert (one["scene/partner"][1] != one["scene/partner"][0]).any(), "no re-grouping: a weaker comparison"
     for k in keys:
         np.testing.assert_allclose(p0[k], one[k], rtol=RTOL, atol=ATOL, err_msg=k)
         np.testing.assert_array_equal(p1[k], p0[k], err_msg=k)
@@ -265,6 +269,7 @@ def test_evaluation_two_processes_equal_one_process(runs):
     keys = [k for k in one if k.startswith("eval/")]
     hip = one["eval/['hip_distance']"]
     assert hip.shape[0] == 2 and np.all(np.isfinite(hip)) and hip.std() > 0  # [seeds, ...]
+    assert one["eval/['regroup_count']"].sum() > 0, "no unit re-grouped"
     for k in keys:
         np.testing.assert_allclose(p0[k], one[k], rtol=RTOL, atol=ATOL, err_msg=k)
         np.testing.assert_array_equal(p1[k], p0[k], err_msg=k)
@@ -443,11 +448,11 @@ def _worker(model_path: str, out: str, written_dir: str, result_path: str) -> No
     cfg = S.SpaceConfig(observed=4, new=6, seam_blend=6, order="parallel", first_clip_steps=0, sampler=SamplerConfig(num_steps=1))
     # (b) a scene of 8 characters (2 planning units, one per device): two clips, random re-groupings.
     scene, _ = jax.jit(SC.start_scene, static_argnums=(2, 3))(net, jax.random.PRNGKey(0), 8, cfg)
-    roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 2, SC.random_policy, cfg, mesh=mesh))
+    roll = jax.jit(lambda n, k, s: SC.rollout(n, k, s, 2, SC.random_policy, cfg, mesh=mesh, reach_m=REACH_M))
     end, clips = sharding.to_host(roll(net, jax.random.PRNGKey(1), scene))
     saved.update({"scene/positions": clips.positions, "scene/partner": clips.partner, "scene/window": end.window})
     # (c) the batched evaluation: 2 seeds of 8-character episodes, the seeds split over the mesh.
-    evaluate = EV.make_evaluator(8, 2, SC.random_policy, cfg, half=2, mesh=mesh)
+    evaluate = EV.make_evaluator(8, 2, SC.random_policy, cfg, half=2, mesh=mesh, reach_m=REACH_M)
     metrics = sharding.to_host(evaluate(net, jax.random.split(jax.random.PRNGKey(7), 2)))
     saved.update({f"eval/{jax.tree_util.keystr(path)}": np.asarray(x)
                   for path, x in jax.tree_util.tree_leaves_with_path(metrics._asdict())})

@@ -44,13 +44,15 @@ RUN_TIMEOUT_S = 900
 CHILD_XLA_FLAGS = "--xla_backend_optimization_level=0"
 TRAINING_BAR = re.compile(r"(^|\r)ppo:\s+\d+%", re.M)  # experiments.ppo's progress bar (tqdm), once training starts
 KILL_BOUND_S = 3 * PEER_TIMEOUT_S + 15  # the others must be gone within this after a process is killed
+# No reach limit, in the PPO job, the scene and the evaluation alike: the tiny random model's dancers
+# wander metres apart, and with the limit no unit would ever re-group.
+REACH_M = 0.0
 MAIN_FLAGS = ["--envs", "2", "--scene-characters", "4", "--rollout-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
               "--eval-episodes", "2", "--ddim-steps", "1", "--first-clip-steps", "0", "--bank-size", "2", "--episode-clips", "2",
               "--chunk", "1", "--hidden", "16", "--layers", "1", "--observed", "4", "--new", "6", "--seam-blend", "6",
               "--order", "parallel", "--no-anneal-lr",  # no schedule: --num-updates does not change the program
               "--actions", "all",  # every planner parameter matters (see test_sharding's PPO check)
-              "--reach-m", "0"]  # the tiny random model's dancers wander metres apart: with the limit no unit re-groups
-REACH_M = 0.0  # the scene and the evaluation of the worker likewise
+              "--reach-m", str(REACH_M)]
 TIMING_KEYS = {"eval_seconds", "train_seconds", "compile_seconds", "seconds_per_update", "total_seconds"}
 # Launcher variables of the machine running the tests must not leak into the children.
 FOREIGN_VARS = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "NUM_PROCESSES",

@@ -145,6 +145,9 @@ def test_batched_evaluation_equals_a_loop_over_seeds():
     row = EV.summarize(batched, data_jerk=0.01)
     json.dumps(row)  # a table row is plain JSON
     assert row["seeds"] == 3 and row["HD"] > 0
+    # The seed spread of the partner distance, to compare two models' scenes on the same keys.
+    np.testing.assert_allclose(row["partner_hip_distance_std"], np.std(np.asarray(batched.partner_hip_distance)),
+                               rtol=1e-6)
 
 
 def test_episode_needs_a_transition():

@@ -157,6 +157,36 @@ def test_integrated_terms_see_a_velocity_bias_and_not_the_position_channel(varia
     assert float(late.integrated) == 0.0
 
 
+@variants
+def test_continuations_get_their_own_gate_and_distance_map_threshold(variant):
+    from mcia.diffusion.losses import LossWeights, diffusion_loss
+
+    x, stats = _loss_batch()
+    target = rep.normalize(x, stats)
+    wobble = 0.05 * jnp.sin(1.3 * jnp.arange(x.shape[2])[:, None] + jnp.arange(66.0))  # [F, 66] positions
+    pred = rep.normalize(x.at[..., rep.POSITIONS].add(wobble), stats)
+    t = jnp.array([800, 900])  # above the gate (t_max 700): no geometric term for an unobserved sample
+    geometric = ("velocity", "bone_length", "foot_skating", "distance_map", "relative_facing")
+    weights = LossWeights(observed_t_max=1000, observed_distance_map_threshold_m=2.5)
+    loss = variant(lambda p, tt, obs: diffusion_loss(p, target[:tt.shape[0]], tt, stats, weights, None, obs))
+    mixed = loss(pred, t, jnp.array([True, False]))
+    # Only the observed sample counts, with the wide threshold: the geometric terms of it alone.
+    alone = diffusion_loss(pred[:1], target[:1], t[:1], stats, LossWeights(t_max=1000, distance_map_threshold_m=2.5))
+    for name in geometric:
+        assert name == "foot_skating" or float(getattr(alone, name)) > 0, name  # no planted feet here
+        assert float(getattr(mixed, name)) == pytest.approx(float(getattr(alone, name)), rel=1e-5), name
+    # Nothing observed, or the fields unset: InterGen's gate, so no geometric term at these steps.
+    for terms in (loss(pred, t, jnp.array([False, False])),
+                  diffusion_loss(pred, target, t, stats, LossWeights(), None, jnp.array([True, True]))):
+        assert all(float(getattr(terms, name)) == 0.0 for name in geometric)
+    # Below the gate the observed sample's wider threshold counts far entries the default skips.
+    low = jnp.array([10, 20])
+    wide = loss(pred, low, jnp.array([True, True]))
+    narrow = diffusion_loss(pred, target, low, stats)
+    assert float(wide.distance_map) != pytest.approx(float(narrow.distance_map), rel=1e-3)
+    assert float(wide.velocity) == pytest.approx(float(narrow.velocity), rel=1e-6)
+
+
 def test_loss_weights_are_flags_recorded_in_the_config():
     from mcia.cli import parse_config
     from mcia.diffusion.losses import LossWeights

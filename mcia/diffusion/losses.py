@@ -3,7 +3,11 @@ terms on the motion as scenes decode it.
 
 All terms compare the predicted clean window with the true one. The geometric terms work on
 de-normalised positions (metres) and apply only to samples with diffusion step ``t <= t_max``
-(700), where the prediction is close enough to a body for geometry to mean something.
+(700), where the prediction is close enough to a body for geometry to mean something. A sample
+that continues a clean observed prefix (what every scene clip is) may get its own gate and
+distance-map threshold (``LossWeights.observed_t_max``, ``observed_distance_map_threshold_m``;
+unset by default, which is InterGen's loss): beside a clean prefix even the prediction from pure
+noise is a body, and its partner distance is what a chain of clips compounds.
 
 InterGen's geometric terms all read the *position* channel. Scenes read a clip from its
 *velocity* channel, integrated from the last observed frame (``SamplerConfig.decode``), and
@@ -43,9 +47,13 @@ class LossWeights:
     # positions: the joint error (m^2) and the distance map's (the same threshold). 0 = InterGen's.
     integrated: float = 0.0
     integrated_distance_map: float = 0.0
+    # Samples that continue a clean observed prefix (``diffusion_loss(observed=...)``, what every
+    # scene clip is): their own gate and distance-map threshold. None = the same as the others'.
+    observed_t_max: int | None = None
+    observed_distance_map_threshold_m: float | None = None
 
     def __post_init__(self):
-        bad = {k: v for k, v in dataclasses.asdict(self).items() if v < 0}
+        bad = {k: v for k, v in dataclasses.asdict(self).items() if v is not None and v < 0}
         if bad:
             raise ValueError(f"LossWeights: weights must be >= 0, got {bad}")
 
@@ -96,7 +104,8 @@ def _masked_mean(x: jax.Array, weight: jax.Array) -> jax.Array:
 
 
 def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.NormStats,
-                   weights: LossWeights = LossWeights(), feature_mask: jax.Array | None = None) -> LossTerms:
+                   weights: LossWeights = LossWeights(), feature_mask: jax.Array | None = None,
+                   observed: jax.Array | None = None) -> LossTerms:
     """InterGen's loss on a batch.
 
     Args:
@@ -108,17 +117,26 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
         Masked features add nothing to the MSE; geometric terms skip joints whose positions are
         masked (velocity, bones, feet, distance map) and frames where a person is masked (facing);
         the integrated terms skip a joint from its first masked frame on.
+      observed: optional [B] bool, the samples whose input had a clean observed prefix; they use
+        ``weights.observed_t_max`` and ``weights.observed_distance_map_threshold_m`` where those are
+        set (None: every sample uses ``t_max`` and ``distance_map_threshold_m``).
     """
     chex.assert_rank(pred, 4)
     chex.assert_equal_shape([pred, target])
     chex.assert_shape(t, (pred.shape[0],))
+    obs = jnp.zeros(t.shape, bool) if observed is None else observed.astype(bool)
+    chex.assert_shape(obs, t.shape)
+    t_max = weights.t_max if weights.observed_t_max is None else jnp.where(obs, weights.observed_t_max, weights.t_max)
+    threshold = (weights.distance_map_threshold_m if weights.observed_distance_map_threshold_m is None
+                 else jnp.where(obs, weights.observed_distance_map_threshold_m,
+                                weights.distance_map_threshold_m)[:, None, None, None])  # [B, 1, 1, 1]
     valid = jnp.ones_like(target) if feature_mask is None else jnp.broadcast_to(feature_mask, target.shape)
     mse = _masked_mean((pred - target) ** 2, valid)
 
     raw_p, raw_t = rep.denormalize(pred, stats), rep.denormalize(target, stats)
     pos_p = rep.features_to_positions(raw_p)  # [B, 2, F, 22, 3]
     pos_t = rep.features_to_positions(raw_t)
-    geom = (t <= weights.t_max).astype(pred.dtype)  # [B]
+    geom = (t <= t_max).astype(pred.dtype)  # [B]
     g_frames = geom[:, None, None]  # broadcast over persons, frames
     pos_valid = valid[..., rep.POSITIONS].reshape(pos_t.shape).min(axis=-1)  # [B, 2, F, 22]
 
@@ -139,7 +157,7 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
     dm_p = cross_distance_map(pos_p)  # [B, F, 22, 22]
     dm_t = cross_distance_map(pos_t)
     pv = pos_valid[:, 0, :, :, None] * pos_valid[:, 1, :, None, :]
-    dm_w = (dm_t < weights.distance_map_threshold_m) * geom[:, None, None, None] * pv
+    dm_w = (dm_t < threshold) * geom[:, None, None, None] * pv
     dmap = _masked_mean((dm_p - dm_t) ** 2, dm_w)
 
     both_valid = pos_valid[:, 0].min(axis=-1) * pos_valid[:, 1].min(axis=-1)  # [B, F]
@@ -153,7 +171,7 @@ def diffusion_loss(pred: jax.Array, target: jax.Array, t: jax.Array, stats: rep.
     integ = _masked_mean(jnp.sum((pos_i - pos_t) ** 2, axis=-1), g_frames[..., None] * int_valid)
     dm_i = cross_distance_map(pos_i)
     iv = int_valid[:, 0, :, :, None] * int_valid[:, 1, :, None, :]
-    int_dmap = _masked_mean((dm_i - dm_t) ** 2, (dm_t < weights.distance_map_threshold_m)
+    int_dmap = _masked_mean((dm_i - dm_t) ** 2, (dm_t < threshold)
                             * geom[:, None, None, None] * iv)
 
     total = (weights.mse * mse + weights.velocity * velocity + weights.bone_length * bone

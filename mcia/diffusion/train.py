@@ -156,9 +156,9 @@ def make_train_step(
     grid and the target is the teacher's ``config.distill_substeps``-step jump instead of the data."""
     tx = make_optimizer(config)
 
-    def loss_fn(params, x_t, t, target, types, dropout_key, mask):
+    def loss_fn(params, x_t, t, target, types, dropout_key, mask, observed):
         pred = model.apply(params, x_t, t, types, deterministic=False, rngs={"dropout": dropout_key})
-        terms = diffusion_loss(pred, target, t, stats, config.loss, mask)
+        terms = diffusion_loss(pred, target, t, stats, config.loss, mask, observed)
         return terms.total, terms
 
     @jax.jit
@@ -182,8 +182,9 @@ def make_train_step(
             index = jax.random.randint(k_t, (config.batch_size,), 0, config.distill_steps)
             x_t, t, target = distill_batch(functools.partial(teacher[0], teacher_params), schedule, x0, given, index,
                                            noise, types, config.distill_steps, config.distill_substeps)
+        observed = jnp.max(given, axis=(1, 2, 3)) > 0  # [B] the samples that continue a clean prefix
         (_, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, x_t, t, target, types, k_drop,
-                                                                       mask)
+                                                                       mask, observed)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         ema = jax.tree_util.tree_map(

@@ -307,7 +307,8 @@ def summarize(metrics: EpisodeMetrics, data_jerk: float, fid_reference: dict | N
     """A Table 1 row's numbers from a batch of episodes (leading seed axis).
 
     TS is the peak of the mean seam curve over all transitions of all seeds; TS_std the std of
-    the per-seed peaks. HD, the close share and foot skating are means over seeds (HD_std: std).
+    the per-seed peaks. HD, the partner hip distance, the close share and foot skating are means over seeds
+    (HD_std, partner_hip_distance_std: their std over seeds).
     TS_raw / AUJ_raw the same on the un-blended motion; seam_jump_m and blend_offset_m means over
     transitions. ``fid_reference``: ``{feature set: GaussianStats}`` (``reference.feature_stats``)
     for FID_k / FID_g / FID_i of the pooled windows (None: no FIDs).
@@ -343,6 +344,7 @@ def summarize(metrics: EpisodeMetrics, data_jerk: float, fid_reference: dict | N
         "partner_contact_depth_share": float(m.partner_contact_share.mean()),
         "partner_contact_depth_mean_m": float(m.partner_contact_depth.mean()),
         "partner_hip_distance_m": float(m.partner_hip_distance.mean()),
+        "partner_hip_distance_std": float(m.partner_hip_distance.std()),
         "partner_tenure_clips": float(m.partner_tenure.mean()),
         "distinct_partners_mean": float(m.distinct_partners.mean()),
         "partnered_share": float(m.partnered_share.mean()),

@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> dict:
     n_plot = max(config.characters)
     for n in config.characters:
         for method in config.methods:
-            policy = policy_for(method, config.planner)
+            policy = policy_for(method, config.planner, config.reach_m)
             keep = n == n_plot and method in ("Ours", "InterGen†")
             metrics, episodes, compile_s, run_s = run_method(net, method, n, config.clips, config.space, config.spacing,
                                                              policy, keys, mesh, keep, radii=ref["bone_radii"],

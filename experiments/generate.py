@@ -103,7 +103,7 @@ def distinct_partners(partner: np.ndarray) -> np.ndarray:
 def main(argv: list[str] | None = None) -> dict:
     config = parse_config(GenerateConfig, argv, description=__doc__)
     check_outputs(config)
-    policy = policy_by_name(config.planner, config.matchings_only)
+    policy = policy_by_name(config.planner, config.matchings_only, reach_m=config.reach_m)
     model = pretrained.load_model(config.model)
     config = dataclasses.replace(config, space=for_model(model, config.space, config.model))
     net = model.net()

@@ -187,3 +187,31 @@ def test_versus_paper_header_names_a_student_and_its_teacher():
     assert "model `student/model.msgpack` against `salsa/model.msgpack`" in both[1]
     assert "| InterGen† | 16 | FID_g | +4.5 | [+4, +5] | worse |" in both
     assert "against `" not in versus_paper_markdown([entry], SpaceConfig(), "runs/student/model.msgpack", "")[1]
+
+
+def test_a_distillations_validation_counts_every_window_as_a_continuation(tmp_path):
+    """A distillation's validation windows all continue a clean prefix, so the continuations' own
+    gate (``LossWeights.observed_t_max``, ``observed_distance_map_threshold_m``) applies to every
+    one of them: the loss equals the one with InterGen's gate set to the same values, and differs
+    from the loss under InterGen's gate alone (the student's grid has steps above its t_max = 700)."""
+    from mcia.diffusion.denoiser import InteractionDenoiser
+    from mcia.diffusion.losses import LossWeights
+    from mcia.diffusion.train import make_eval_loss
+
+    data = _synthetic_windows(4)
+    stats = rep.compute_norm_stats(data)
+    apply, params = _teacher(frames=8)
+    student = InteractionDenoiser(apply.config)
+    student_params = jax.tree_util.tree_map(lambda p: p * 1.1, params)  # not the teacher: nonzero terms
+
+    def val(loss):
+        cfg = dataclasses.replace(_tiny(tmp_path), loss=loss, prefix_frames=3, distill_steps=4,
+                                  distill_substeps=1)
+        fn = make_eval_loss(cfg, student, SCHEDULE, stats, 0, (apply, params))
+        return np.asarray(fn(student_params, jnp.asarray(data), jax.random.PRNGKey(0)))
+
+    gated = val(LossWeights(observed_t_max=1000, observed_distance_map_threshold_m=2.5))
+    every = val(LossWeights(t_max=1000, distance_map_threshold_m=2.5))
+    plain = val(LossWeights())
+    np.testing.assert_allclose(gated, every, rtol=1e-6)
+    assert not np.allclose(gated, plain, rtol=1e-4), (gated, plain)

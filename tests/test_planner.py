@@ -645,6 +645,15 @@ def test_loaded_policy_runs_in_a_scene_rollout(ppo_run):
     np.testing.assert_array_equal(clips.actions[0], np.argmax(np.asarray(logits), axis=1))
     np.testing.assert_array_equal(clips.partner[0], SC.apply_actions(scene.partner, scene.units, clips.actions[0]))
     np.testing.assert_array_equal(SC.unit_recent(scene2)[:, :2], np.asarray(clips.actions)[::-1].T)
+    # The caller's reach limit, not the checkpoint's (0 here), is what the observation marks: with a
+    # limit below every unit's spread each unit may only keep its grouping, and the greedy policy does.
+    spread = np.asarray(SC.unit_spread(scene))
+    assert spread.min() > 0.05, spread
+    tight = load_policy(ppo_run["planner"], reach_m=0.05)
+    kept = jax.jit(tight)(jax.random.PRNGKey(3), scene)
+    np.testing.assert_array_equal(kept, SC.unit_actions(scene.partner, scene.units))
+    obs = jax.jit(lambda s: scene_observations(s, meta["episode_clips"], planner_action_set(meta), 0.05))(scene)
+    np.testing.assert_array_equal(obs.allowed, jax.nn.one_hot(SC.unit_actions(scene.partner, scene.units), G.NUM_ACTIONS))
 
 
 # =========================================================================== the scene world

@@ -246,14 +246,16 @@ def make_eval_loss(
         if teacher is None:
             t = (jnp.arange(n) * schedule.betas.shape[0] // n).astype(jnp.int32)
             x_t, target = q_sample(schedule, x0, t, noise), x0
+            observed = None  # nothing observed
         else:
+            observed = jnp.ones((n,), bool)  # every window continues its prefix
             given = jnp.broadcast_to((jnp.arange(x0.shape[2]) < config.prefix_frames)[None, None, :, None],
                                      (n, 2, x0.shape[2], 1)).astype(jnp.float32)
             x_t, t, target = distill_batch(functools.partial(teacher[0], teacher_params), schedule, x0, given,
                                            jnp.arange(n) % config.distill_steps, noise, types, config.distill_steps,
                                            config.distill_substeps)
         pred = model.apply(params, x_t, t, types, deterministic=True)
-        return diffusion_loss(pred, target, t, stats, config.loss, loss_mask(frame_valid, feature_valid))
+        return diffusion_loss(pred, target, t, stats, config.loss, loss_mask(frame_valid, feature_valid), observed)
 
     teacher_params = None if teacher is None else teacher[1]
     return lambda params, data, key, frame_valid=None, feature_valid=None: eval_loss(

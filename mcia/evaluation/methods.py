@@ -47,8 +47,9 @@ def spacing_for(method: str, spacing: float) -> float:
     return 0.0 if method == "InterGen" else spacing
 
 
-def policy_for(method: str, planner: str):
-    """The method's scene policy; ``planner`` names the learned one (see ``policy_by_name``)."""
+def policy_for(method: str, planner: str, reach_m: float | None = None):
+    """The method's scene policy; ``planner`` names the learned one (see ``policy_by_name``), and
+    ``reach_m`` is the rollout's reach limit its observation marks (None: its training's)."""
     if method in INDEPENDENT or method == "keep_partners":
         return SC.keep_policy
     if method == "InterGen†":
@@ -57,7 +58,7 @@ def policy_for(method: str, planner: str):
         return lambda key, scene: SC.random_policy(key, scene, matchings_only=True)
     if method != "Ours":
         raise ValueError(f"unknown method {method!r}; known: {list(METHODS)}")
-    return policy_by_name(planner)
+    return policy_by_name(planner, reach_m=reach_m)
 
 
 def run_method(net, method: str, characters: int, clips: int, space: SpaceConfig, spacing: float, policy, keys,

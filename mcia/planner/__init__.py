@@ -32,18 +32,21 @@ def load_planner(path: str | Path) -> tuple[Planner, dict, dict]:
     return network, raw["params"], meta
 
 
-def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True):
+def load_policy(path: str | Path = DEFAULT_PLANNER_PATH, greedy: bool = True, reach_m: float | None = None):
     """A scene policy ``(key, scene) -> actions [U]`` from a planner checkpoint: the most
-    likely re-grouping per unit (``greedy``) or a sample."""
+    likely re-grouping per unit (``greedy``) or a sample. ``reach_m``: the reach limit of the
+    rollout the policy runs in (``scene.rollout``'s), which the planner's observation marks; None:
+    the limit the planner was trained with."""
     network, params, meta = load_planner(path)
     params = jax.tree_util.tree_map(jnp.asarray, params)
     episode_clips = int(meta.get("episode_clips", E.EnvConfig().episode_clips))
     action_set = planner_action_set(meta)
 
     window = int(meta.get("novelty_window", E.EnvConfig().novelty_window))
-    # Where the planner may only keep a grouping (a planner from before the reach limit: the default;
-    # a rollout keeps the grouping of a unit out of its own reach whatever the policy says).
-    reach_m = float(meta.get("reach_m", SC.REACH_M))
+    # Where the planner may only keep a grouping: the rollout's limit, for the observation to show what
+    # the rollout allows (a unit out of its reach keeps its grouping whatever the policy says); by
+    # default the training's (a planner from before the reach limit: the default).
+    reach_m = float(meta.get("reach_m", SC.REACH_M)) if reach_m is None else float(reach_m)
 
     def policy(key, scene):
         if scene.memory.shape[1] != window:  # static: raised while tracing
@@ -62,11 +65,14 @@ def planner_action_set(meta: dict) -> str:
     return str(meta.get("actions", "matchings" if meta.get("matchings_only", False) else "all"))
 
 
-def policy_by_name(planner: str, matchings_only: bool = False, flag: str = "--planner"):
+def policy_by_name(planner: str, matchings_only: bool = False, flag: str = "--planner",
+                   reach_m: float | None = None):
     """A scene policy ``(key, scene) -> actions [U]`` by name: ``"learned"`` (the shipped planner,
     greedy), ``"random"`` (uniform re-groupings; ``matchings_only``: the three perfect matchings),
     ``"keep"`` (everyone keeps their partner), or the path of a planner checkpoint; ``flag``: the
-    command-line flag a bad name is reported under."""
+    command-line flag a bad name is reported under; ``reach_m``: the rollout's reach limit, which
+    a learned planner's observation marks (None: the one it was trained with; see
+    :func:`load_policy`)."""
     if planner == "random":
         return lambda k, s: SC.random_policy(k, s, matchings_only)
     if planner == "keep":
@@ -74,5 +80,5 @@ def policy_by_name(planner: str, matchings_only: bool = False, flag: str = "--pl
     path = DEFAULT_PLANNER_PATH if planner == "learned" else Path(planner)
     if not path.is_file():
         raise ValueError(f"{flag} {planner!r}: not 'learned', 'random', 'keep' or a planner checkpoint file")
-    return load_policy(path)
+    return load_policy(path, reach_m=reach_m)
 

@@ -48,6 +48,22 @@ def test_constant_velocity_has_zero_jerk(variant):
     assert row["TS"] < 1e-5 and abs(row["AUJ"] - 0.5 * 7) < 1e-4 and row["TS_regroup"] is None
 
 
+def test_kept_and_regrouping_seams_are_averaged_apart():
+    """Clip 0 -> 1 keeps every partner and dancer 0 jumps 10 cm there; clip 1 -> 2 re-pairs everyone
+    smoothly: TS_kept is that jump's peak over the four kept seams, TS_regroup 0, TS over all eight."""
+    frames = 3 * W_NEW
+    world = _static_bodies([(0, 0), (1, 0), (0, 3), (1, 3)], frames)
+    world[0, W_NEW:, :, 0] += 0.1
+    partner = jnp.asarray(np.array([[1, 0, 3, 2], [1, 0, 3, 2], [2, 3, 0, 1]]))
+    m = jax.jit(lambda p, q, r: EV.episode_metrics(p, q, r, half=3))(_clips(world.astype(np.float32)), partner,
+                                                                      jnp.ones(4))
+    assert float(m.jerk_count) == 8 and float(m.regroup_count) == 4
+    row = EV.summarize(jax.tree_util.tree_map(lambda x: x[None], m), data_jerk=0.0)
+    np.testing.assert_allclose(row["TS_kept"], 0.2 / 4, atol=1e-5)
+    np.testing.assert_allclose(row["TS"], 0.2 / 8, atol=1e-5)
+    assert row["TS_regroup"] < 1e-5 and row["regroup_transitions"] == 4
+
+
 def test_a_seam_jump_is_seen_at_the_seam():
     frames = 3 * W_NEW
     world = _static_bodies([(0, 0), (1, 0)], frames)

@@ -9,7 +9,8 @@ Transition smoothness follows FlowMDM: the per-frame jerk curve (:func:`jerk_cur
 real character is cut out around every clip seam (``TS_HALF`` jerk entries either side of the
 entry centred on the seam), averaged over all transitions, and TS is the peak of that mean
 curve; AUJ is the sum over the window of ``|mean curve - data mean jerk|``. Seams where a
-character's partner changes are also averaged on their own (``TS_regroup``).
+character's partner changes are also averaged on their own (``TS_regroup``), and so are the others,
+where a character keeps its partner (``TS_kept``).
 
 Seam blending makes every output seam smooth whatever the planner chose, so the same numbers are
 also taken on the motion as the model made it (``raw_positions``: every clip before blending):
@@ -335,6 +336,8 @@ def summarize(metrics: EpisodeMetrics, data_jerk: float, fid_reference: dict | N
         "non_partner_close_share": float(m.close_share.mean()),
         "foot_skating": float(m.foot_skating.mean()),
         "TS_regroup": float((m.regroup_jerk_sum.sum(axis=0) / regroup).max()) if regroup > 0 else None,
+        "TS_kept": (float(((m.jerk_sum - m.regroup_jerk_sum).sum(axis=0) / (transitions - regroup)).max())
+                    if transitions - regroup > 0.5 else None),
         "regroup_transitions": int(regroup),
         "new_pairs_per_episode": float(m.new_pairs.mean()),
         "mean_jerk": float(m.mean_jerk.mean()),

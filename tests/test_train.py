@@ -84,6 +84,28 @@ def test_resume_continues_step_count_and_curve(tmp_path):
     assert meta["step"] == 4 and meta["motion_types"] == ["salsa"]
 
 
+def test_keep_every_leaves_a_model_per_kept_step_for_the_curves(tmp_path):
+    """``keep_every`` 2 over 4 steps (resumed once): model_000002 and model_000004 beside the latest,
+    each the EMA model of its step (the latest equals the last kept one); a negative value is named."""
+    data = _synthetic_windows(6)
+    stats = rep.compute_norm_stats(data)
+    cfg = _tiny(tmp_path, steps=3, keep_every=2, ckpt_every=3)
+    train(cfg, data[:4], data[4:], stats, progress=False)
+    train(dataclasses.replace(cfg, steps=4), data[:4], data[4:], stats, progress=False)
+    run = tmp_path / "run"
+    assert sorted(p.name for p in run.glob("model_*.msgpack")) == ["model_000002.msgpack", "model_000004.msgpack"]
+    kept2, meta2 = checkpoint.load(run / "model_000002.msgpack")
+    kept4, meta4 = checkpoint.load(run / "model_000004.msgpack")
+    latest, meta = checkpoint.load(run / "model.msgpack")
+    assert (meta2["step"], meta4["step"], meta["step"]) == (2, 4, 4)
+    for a, b in zip(jax.tree_util.tree_leaves(kept4), jax.tree_util.tree_leaves(latest)):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(kept2),
+                                                         jax.tree_util.tree_leaves(latest)))
+    with pytest.raises(ValueError, match="keep_every must be >= 0"):
+        dataclasses.replace(cfg, keep_every=-1)
+
+
 def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path):
     data = _synthetic_windows(4)
     stats = rep.compute_norm_stats(data)

@@ -67,6 +67,9 @@ class TrainConfig:
     log_every: int = 50  # steps between log rows
     val_every: int = 500  # steps between validation losses
     ckpt_every: int = 500  # steps between checkpoints
+    # Also keep the model of every this many steps as model_<step>.msgpack beside the latest (a curve
+    # against training step: experiments.seam_curve --models RUN/model_*.msgpack); 0 = the latest only.
+    keep_every: int = 0
     val_windows: int = 256  # held-out windows of the validation loss
     seed: int = 0  # PRNG seed (initialisation, batches, noise)
 
@@ -74,6 +77,9 @@ class TrainConfig:
         if self.distill_steps < 1 or self.distill_substeps < 1:
             raise ValueError(f"TrainConfig: distill_steps and distill_substeps must be >= 1, got "
                              f"{self.distill_steps}, {self.distill_substeps}")
+        if self.keep_every < 0:
+            raise ValueError(f"TrainConfig: keep_every must be >= 0 steps (0: keep the latest model only), got "
+                             f"{self.keep_every}")
         if not 0.0 <= self.prefix_prob <= 1.0:
             raise ValueError(f"TrainConfig: prefix_prob must lie in [0, 1], got {self.prefix_prob}")
 
@@ -374,13 +380,19 @@ def checkpoint_step(out: Path, state: TrainState, rows: list[dict], meta: dict, 
     sampling loads) for the state at ``meta["step"]``."""
     checkpoint.save(out / "checkpoint.msgpack", state, meta)
     _write_log(out / "log.csv", rows)
+    save_model(out / "model.msgpack", state, rows, meta, stats)
+    if len(rows) > 1:
+        _plot_log(rows, out / "loss.png")
+
+
+def save_model(path: Path, state: TrainState, rows: list[dict], meta: dict, stats: rep.NormStats) -> None:
+    """``model.msgpack``-style file of the state's EMA parameters (what sampling loads), with the
+    run's ``meta`` (its ``step`` included) and the last log row's losses."""
     model_meta = dict(meta)
     if rows:
         model_meta["final"] = {k: rows[-1][k] for k in ("loss", "val_loss") if k in rows[-1]}
     tree = {"params": state.ema_params, "stats": {"mean": stats.mean, "std": stats.std}}
-    checkpoint.save(out / "model.msgpack", tree, model_meta)
-    if len(rows) > 1:
-        _plot_log(rows, out / "loss.png")
+    checkpoint.save(path, tree, model_meta)
 
 
 def load_teacher(config: TrainConfig, stats: rep.NormStats, motion_types: tuple[str, ...]) -> tuple[TeacherFn, Any]:
@@ -475,6 +487,8 @@ def train(config: TrainConfig, train_data: np.ndarray, val_data: np.ndarray, sta
         if (step % config.ckpt_every == 0 or step == config.steps) and _finite(state.params):
             checkpoint_step(out, state, rows, {"step": step, **meta}, stats)
             saved_step = step
+        if config.keep_every and step % config.keep_every == 0 and _finite(state.params):
+            save_model(out / f"model_{step:06d}.msgpack", state, rows, {"step": step, **meta}, stats)
     bar.close()
     return _record(out, state, rows)
 

@@ -1,7 +1,7 @@
 """Speed of the planner's environment and of scene clips on this CPU: the paper's configuration
 beside the default one.
 
-    python -m benchmarks.env [--model PATH] [--envs 8] [--characters 16 64] [--ddim-steps 4] [--no-paper]
+    python -m benchmarks.env [--model PATH] [--envs 8] [--characters 16 64] [--ddim-steps 5] [--no-paper]
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python -m benchmarks.env --devices 2
 
 Two interaction spaces run side by side on the same inputs: the paper's configuration

@@ -476,5 +476,5 @@ def test_auto_solver_resolves_to_a_models_recommendation_else_2m(trained_like):
 
     space = for_model(fighting, SpaceConfig())
     assert space.sampler.solver == "ddim" and space.first_clip_sampler.solver == "ddim"
-    assert "4 DDIM steps" in space.steps_label
+    assert "5 DDIM steps" in space.steps_label
 

@@ -50,10 +50,11 @@ class SpaceConfig:
     # four group slots of every unit (an unused slot's work is thrown away); "packed" only the real
     # groups, U at a time (units_clip). The same clips wherever no unit has four groups.
     layout: Literal["slots", "packed"] = "packed"
-    # 4 steps (DPM-Solver++(2M), SamplerConfig.solver): 8x the paper configuration's environment rate;
-    # at N = 16 against it (16 seeds): TS, close share, FID_k and FID_i level, contact and foot skating
-    # better, FID_g worse (+1.5; +3.7 with DDIM's update) (docs/DECISIONS.md)
-    sampler: smp.SamplerConfig = smp.SamplerConfig(num_steps=4)
+    # 5 steps (DPM-Solver++(2M), SamplerConfig.solver): 5.5x the paper configuration's environment
+    # rate; at N = 16 against it (16 seeds) no statistic worse: TS, close share, FID_k, FID_g (+0.36
+    # [-0.03, +0.72]) and FID_i level, contact and foot skating better; 4 steps left FID_g worse
+    # (+0.51 [+0.13, +0.89]) (docs/DECISIONS.md)
+    sampler: smp.SamplerConfig = smp.SamplerConfig(num_steps=5)
     guidance: GuidanceConfig = GuidanceConfig()
     # Frames over which a clip's generated frames are blended onto its observed ones (0 = off;
     # sampler.align_to_observed). Off: decoded from their velocities (SamplerConfig.decode), clips
@@ -83,7 +84,7 @@ class SpaceConfig:
 
     @property
     def steps_label(self) -> str:
-        """The step counts and solver for a table's notes: "4 DPM-Solver++(2M) steps (a scene's first
+        """The step counts and solver for a table's notes: "5 DPM-Solver++(2M) steps (a scene's first
         clip 20)"."""
         first = self.first_clip_sampler.num_steps
         steps = f"{self.sampler.num_steps} {smp.SOLVER_LABELS[self.sampler.resolved().solver]} steps"

@@ -85,11 +85,11 @@ def test_the_planner_defaults_are_the_measured_ones():
     ppo = importlib.import_module("experiments.ppo")
     assert ppo.MainConfig().ppo == PPOConfig()
     assert (PPOConfig().lr, PPOConfig().ent_coef, PPOConfig().num_updates) == (3e-3, 0.003, 120)
-    # The planner acts in the default space: the paper's order, only real groups, 4 DDIM steps a
+    # The planner acts in the default space: the paper's order, only real groups, 5 DDIM steps a
     # clip and 20 for a scene's first clip (the environment's bank).
     assert EnvConfig().space == SpaceConfig()
     space = SpaceConfig()
-    assert (space.order, space.layout, space.sampler.num_steps, space.first_clip_steps) == ("sequential", "packed", 4, 20)
+    assert (space.order, space.layout, space.sampler.num_steps, space.first_clip_steps) == ("sequential", "packed", 5, 20)
 
 
 @pytest.mark.parametrize("label, cls, aliases", _command_configs(), ids=[c[0] for c in _command_configs()])

@@ -87,12 +87,13 @@ def test_bad_input_is_named():
         viewer.scene_page(positions * np.nan, partners, 30)
 
 
-def chromium(tmp_path: Path, url: str, mode: list[str]) -> subprocess.CompletedProcess:
+def chromium(tmp_path: Path, url: str, mode: list[str], budget_ms: int = 2000) -> subprocess.CompletedProcess:
+    """Chromium headless on ``url`` for ``budget_ms`` of virtual time (the page's clock)."""
     profile = tmp_path / f"profile{len(list(tmp_path.glob('profile*')))}"  # a fresh profile every run
     args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-quic",
             "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync",
             f"--user-data-dir={profile}", f"--window-size={SIZE[0]},{SIZE[1] + 48}", "--hide-scrollbars",
-            "--virtual-time-budget=2000", *mode, url]
+            f"--virtual-time-budget={budget_ms}", *mode, url]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
@@ -129,8 +130,11 @@ def test_page_in_headless_chromium(tmp_path):
     assert attrs["ready"] == "1" and json.loads(attrs["errors"]) == []
     assert (attrs["frame"], attrs["clip"]) == ("12", "0")  # opened paused at the asked frame
     assert json.loads(attrs["canvas"]) == list(SIZE)
-    playing = body_attributes(chromium(tmp_path, url, ["--dump-dom"]).stdout)
-    assert json.loads(playing["errors"]) == [] and int(playing["frame"]) > 0  # without ?frame it plays
+    # Without ?frame it plays: the frames its playback advanced (data-played, loops included; the
+    # frame itself can be back at 0 after a loop: once seen in a full suite with 2 s of virtual time
+    # and this 2 s scene). More virtual time leaves room for the animation frames on loaded cores.
+    playing = body_attributes(chromium(tmp_path, url, ["--dump-dom"], budget_ms=4000).stdout)
+    assert json.loads(playing["errors"]) == [] and float(playing.get("played", 0)) > 0
     view_projection = json.loads(attrs["view-projection"])
 
     shots = {}

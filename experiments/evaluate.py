@@ -70,7 +70,7 @@ class EvaluateConfig:
     characters: tuple[int, ...] = (4, 16)  # scene sizes
     clips: int = 6  # clips per episode, the first included (clips - 1 transitions per character)
     methods: tuple[Method, ...] = METHODS  # methods to run
-    planner: str = "learned"  # the shipped planner, or a planner checkpoint
+    planner: str = "learned"  # the shipped planner, a planner checkpoint, or the rule hold_then_repair[:K] (a reference)
     model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the two-character model
     # Source data for the reference statistics; "" = the model's training data (the shipped
     # reference.npz beside the model when that is absent)

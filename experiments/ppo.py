@@ -51,7 +51,7 @@ from mcia.diffusion import pretrained
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
 from mcia.interaction.space import for_model
-from mcia.planner import ppo
+from mcia.planner import hold_then_repair, keep_action, ppo
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any training seed
 # What a resumed run may change: how long it trains, its evaluation, where it lives, on how many
@@ -84,24 +84,6 @@ def make_env(config: MainConfig, model) -> tuple[E.SceneEnv, E.EnvParams]:
     env = E.SceneEnv(config.env)
     key = jax.random.PRNGKey
     return env, E.make_params(env, model.net(), key(config.seed + 77), key(config.seed + 78))
-
-
-def keep_action(obs: E.Observation) -> jax.Array:
-    """The re-grouping that keeps everyone's partner, from the observation's partner matrix."""
-    partner = jnp.where(obs.partner.sum(axis=1) > 0, jnp.argmax(obs.partner, axis=1), -1)
-    return jnp.argmax((jnp.asarray(G.PARTNER) == partner[None]).all(axis=1)).astype(jnp.int32)
-
-
-def hold_then_repair(obs: E.Observation, hold: int) -> jax.Array:
-    """A hand-made reference, not learned: keep everyone's partner until the current grouping has
-    lasted ``hold`` clips (its count in the unit's recent groupings), then change to the matching
-    whose pairs were grouped together least in the novelty window (not the current grouping).
-    What a simple "dance a while, then change partners" rule earns under the reward in use."""
-    keep = keep_action(obs)
-    partner = jnp.asarray(G.PARTNER)[: G.NUM_MATCHINGS]  # [3, 4]
-    met = jnp.sum(jnp.take_along_axis(obs.met, partner.T, axis=1), axis=0)  # [3] met pairs (x2) per matching
-    met = jnp.where(jnp.arange(G.NUM_MATCHINGS) == keep, jnp.inf, met)
-    return jnp.where(obs.recent[keep] >= hold, jnp.argmin(met), keep).astype(jnp.int32)
 
 
 def write_curve(rows: list[dict], out: Path, actions: str = "all") -> None:

@@ -599,7 +599,7 @@ def test_ppo_main_outputs(ppo_run):
 
 def test_hold_then_repair_hand_made():
     """Keeps until the grouping is ``hold`` clips old, then the least-met other matching."""
-    from experiments.ppo import hold_then_repair
+    from mcia.planner import hold_then_repair
 
     partner = jnp.zeros((4, 4)).at[0, 1].set(1).at[1, 0].set(1).at[2, 3].set(1).at[3, 2].set(1)  # (0,1),(2,3)
     met = partner.at[0, 2].set(1).at[2, 0].set(1)  # 0 and 2 were grouped lately: matching 1 is "met"
@@ -728,6 +728,36 @@ def test_scene_env_step_rewards_every_unit_on_its_raw_clip(scene_setup):
     np.testing.assert_array_equal(obs2.progress, [0.0, 0.0])
 
 
+def test_rule_policy_holds_then_moves_to_a_new_matching(scene_setup):
+    """The hand-made rule as a scene policy (``policy_by_name("hold_then_repair:2")``): at the
+    start every unit keeps its grouping (it has lasted one clip); after one kept clip a unit of four
+    real dancers moves to a matching other than its current one, and is the same under jit."""
+    from mcia.planner import policy_by_name
+
+    env, params, reset, step = scene_setup
+    _, state = reset(KEY, params)
+    rule = jax.jit(policy_by_name("hold_then_repair:2"))
+    first = rule(KEY, state.scene)
+    assert first.shape == (2,) and first.dtype == jnp.int32
+    np.testing.assert_array_equal(first, SC.keep_policy(KEY, state.scene))
+    _, kept, _, _, _ = step(jax.random.PRNGKey(5), state, first, params)
+    scene = kept.scene
+    second = np.asarray(rule(KEY, scene))
+    full = int(np.argmax(np.asarray(scene.real)[np.asarray(scene.units)].sum(axis=1) == 4))  # the unit of 4 reals
+    current = int(SC.unit_actions(scene.partner, scene.units)[full])
+    assert second[full] != current and second[full] < G.NUM_MATCHINGS, (second, current)
+    np.testing.assert_array_equal(second, policy_by_name("hold_then_repair:2")(KEY, scene))
+    np.testing.assert_array_equal(policy_by_name("hold_then_repair:3")(KEY, scene)[full], current)
+
+
+@pytest.mark.parametrize("name", ["hold_then_repair:0", "hold_then_repair:x", "hold_then_repair:"])
+def test_rule_policy_names_a_bad_hold(name):
+    from mcia.planner import policy_by_name
+
+    with pytest.raises(ValueError, match="--planner 'hold_then_repair:.*': the rule's hold after ':'"):
+        policy_by_name(name)
+
+
 def test_scene_env_unit_out_of_reach_keeps_its_grouping(scene_setup):
     """With a reach limit between the two units' spreads, the wider unit's observation allows only
     its current grouping, and a step keeps that grouping whatever the action (the transitions
@@ -784,7 +814,7 @@ def test_ppo_trains_every_unit_of_a_scene(scene_setup):
 
 
 def _keep(obs: E.Observation) -> jax.Array:
-    from experiments.ppo import keep_action
+    from mcia.planner import keep_action
 
     return keep_action(obs)
 

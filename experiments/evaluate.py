@@ -319,7 +319,8 @@ def main(argv: list[str] | None = None) -> dict:
     body = table_markdown(rows, claims)
     if versus:
         body += versus_paper_markdown(versus, config.space, config.model, config.paper_model)
-    text = "\n".join(["# Table 1: scene methods", ""] + body + [""] + notes) + "\n"
+    driver = [] if config.planner == "learned" else [f"`Ours` is driven by `--planner {config.planner}`, not the shipped planner.", ""]
+    text = "\n".join(["# Table 1: scene methods", ""] + driver + body + [""] + notes) + "\n"
     (out / "table1.md").write_text(text)
     reference_summary = {k: float(ref[k]) for k in REF.SCALARS}
     (out / "table1.json").write_text(json.dumps({"rows": rows, "claims": claims, "versus_paper": versus,

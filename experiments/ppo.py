@@ -51,7 +51,7 @@ from mcia.diffusion import pretrained
 from mcia.interaction import env as E
 from mcia.interaction import groups as G
 from mcia.interaction.space import for_model
-from mcia.planner import hold_then_repair, keep_action, ppo
+from mcia.planner import hold_then_repair, keep_action, ppo, rule_hold
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation keys come from here, far from any training seed
 # What a resumed run may change: how long it trains, its evaluation, where it lives, on how many
@@ -215,7 +215,7 @@ def evaluate_policies(network, params, env, env_params, config: MainConfig) -> d
                                       lambda: jax.random.randint(key, (), 0, G.NUM_ACTIONS),
                                       lambda: keep_action(obs),
                                       lambda: pi.sample(seed=key).astype(jnp.int32),
-                                      lambda: hold_then_repair(obs, max(config.env.div_tenure, 2))])
+                                      lambda: hold_then_repair(obs, rule_hold(config.env.div_tenure))])
 
     @jax.jit
     def evaluate(index, key):

@@ -23,7 +23,15 @@ from mcia.planner.network import Planner, PlannerConfig
 
 DEFAULT_PLANNER_PATH = Path(__file__).resolve().parents[1] / "assets" / "planner" / "planner.msgpack"
 RULE = "hold_then_repair"  # policy_by_name's name of the hand-made rule; "hold_then_repair:K" holds K clips
-RULE_HOLD = 2  # clips the rule keeps a grouping when its name gives no K (the reward's div_tenure)
+
+
+def rule_hold(div_tenure: int) -> int:
+    """Clips the rule keeps a grouping under a reward whose novelty needs ``div_tenure`` clips
+    together (at least 2: keeping one clip only is re-grouping at every clip)."""
+    return max(div_tenure, 2)
+
+
+RULE_HOLD = rule_hold(E.EnvConfig().div_tenure)  # the rule's hold when its name gives no K
 
 
 def keep_action(obs: E.Observation) -> jax.Array:

@@ -24,7 +24,7 @@ import pytest
 from denoiser_helpers import random_denoiser_params
 from mcia import checkpoint
 from mcia import representation as rep
-from mcia.data.skeleton import FPS, LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, RIGHT_HIP, RIGHT_SHOULDER
+from mcia.data.skeleton import FPS, LEFT_HIP, LEFT_SHOULDER, NUM_JOINTS, PELVIS, RIGHT_HIP, RIGHT_SHOULDER
 from mcia.diffusion.denoiser import DenoiserConfig, InteractionDenoiser
 from mcia.diffusion.net import make_net
 from mcia.diffusion.sampler import SamplerConfig
@@ -310,6 +310,34 @@ def test_guidance_objective_ignores_invalid_targets():
     # Only real members are measured: B alone (0.8 m from the target) scores more than A and B
     # together (A stands on it).
     assert j(on_top, jnp.ones(1), jnp.array([0.0, 1.0])) > j(on_top, jnp.ones(1))
+
+
+def test_partner_pull_is_a_hinge_on_the_partners_distance():
+    """lambda_partner's term on a hand-made pair standing 0.8 m apart in every frame: minus the
+    metres beyond partner_distance, averaged over the generated frames; nothing for a virtual
+    partner; its gradient moves B towards A."""
+    window = jnp.asarray(canonical_pair(speed=0.0))  # A at the origin, B 0.8 m in front (+z)
+    frame = rep.identity_frame()
+    none = GD.Targets(jnp.zeros((0, W, 2)), jnp.zeros((0,)))
+
+    def config(weight, distance):
+        return dataclasses.replace(CFG.guidance, hip_weight=0.0, acc_weight=0.0, partner_weight=weight,
+                                   partner_distance=distance)
+
+    def j(weight, distance, real=jnp.ones(2), x=window):
+        g = config(weight, distance)
+        return jax.jit(lambda x, r: GD.guidance_objective(x, frame, r, none, STATS01, CFG.observed, g))(x, real)
+
+    assert float(j(1.0, 0.5)) == pytest.approx(-0.3, abs=1e-4)
+    assert float(j(2.0, 0.5)) == pytest.approx(-0.6, abs=2e-4)
+    assert float(j(1.0, 0.9)) == 0.0, "within partner_distance: no pull"
+    assert float(j(1.0, 0.5, jnp.array([1.0, 0.0]))) == 0.0, "a virtual partner is not pulled"
+    assert not dataclasses.replace(CFG.guidance, hip_weight=0.0, acc_weight=0.0).active
+    assert config(1.0, 0.5).active
+    grad = jax.grad(lambda x: j(1.0, 0.5, x=x))(window)
+    pelvis_z = rep.POSITIONS.start + 3 * PELVIS + 2
+    assert float(grad[1, -1, pelvis_z]) < 0.0 < float(grad[0, -1, pelvis_z]), "B pulled back towards A, A towards B"
+    assert float(jnp.abs(grad[:, : CFG.observed]).max()) == 0.0, "observed frames are not pulled"
 
 
 @variants

@@ -39,6 +39,11 @@ class GuidanceConfig:
     # lambda_acc (J_acc in (m/s^2)^2), the paper's seam smoothness; with clips decoded from their
     # velocities its effect is small (N = 16, 8 seeds: TS 0.050 against 0.051 off; docs/DECISIONS.md)
     acc_weight: float = 3e-6
+    # lambda_partner (not in the paper): pulls the two real members of a group towards each other
+    # while their hips are more than partner_distance apart, a hinge on the ground plane (measured,
+    # docs/DECISIONS.md "A pull between partners"); 0: off, the paper's objective
+    partner_weight: float = 0.0
+    partner_distance: float = 0.7  # metres, the data's median partner hip distance (salsa, held-out)
     seam_frames: int = 5  # frames on each side of the seam that J_acc looks at
     guidance_scale: float = 10.0  # s; measured: non-partner closeness 7.9 % off, 1.5 % at 3, 0.15 % at 10
     rigid_guidance: bool = True  # the hip gradient moves the whole body (see rigid_precondition)
@@ -50,7 +55,7 @@ class GuidanceConfig:
     @property
     def active(self) -> bool:
         """Whether any guidance is compiled at all."""
-        return self.enabled and bool(self.hip_weight or self.acc_weight)
+        return self.enabled and bool(self.hip_weight or self.acc_weight or self.partner_weight)
 
 
 class Targets(NamedTuple):
@@ -85,6 +90,12 @@ def guidance_objective(x0: jax.Array, frame: rep.CanonicalFrame, real: jax.Array
         generated = (jnp.arange(w) >= observed).astype(jnp.float32)
         per = jnp.sum(capped, axis=1) * generated[None] * member[:, None]  # [2, W]
         objective += config.hip_weight * jnp.sum(per) / jnp.maximum(jnp.sum(member) * jnp.sum(generated), 1.0)
+    if config.partner_weight:
+        hips = pos[:, :, PELVIS][..., jnp.array([0, 2])]  # [2, W, 2]
+        d = jnp.sqrt(jnp.sum((hips[0] - hips[1]) ** 2, axis=-1) + 1e-8)  # [W]
+        generated = (jnp.arange(w) >= observed).astype(jnp.float32)
+        beyond = jnp.maximum(d - config.partner_distance, 0.0) * generated * member[0] * member[1]
+        objective -= config.partner_weight * jnp.sum(beyond) / jnp.maximum(jnp.sum(generated), 1.0)
     if config.acc_weight:
         acc = (pos[:, 2:] - 2 * pos[:, 1:-1] + pos[:, :-2]) * float(FPS) ** 2  # [2, W-2, 22, 3]; acc[f] at f+1
         centre = jnp.arange(w - 2) + 1

@@ -50,7 +50,7 @@ class GenerateConfig:
     characters: int = 8  # characters in the scene
     clips: int = 6  # clips of one second, the first included
     seed: int = 0  # PRNG seed (same seed, same scene)
-    planner: str = "learned"  # learned (the built-in planner), random, keep (partners never change), hold_then_repair[:K] (keep K clips, default 2, then the least-met matching), or a path
+    planner: str = "learned"  # learned (the built-in planner), random, keep (partners never change), hold_then_repair[:K] (keep K clips, default the reward's div_tenure (3), then the least-met matching), or a path
     matchings_only: bool = False  # random planner: only the three perfect matchings
     model: str = str(pretrained.DEFAULT_MODEL_PATH)  # the two-character model
     out: str = "out/generate"  # output directory

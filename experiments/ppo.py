@@ -9,7 +9,7 @@ planner. Every setting of ``PPOConfig`` (``--lr``, ``--envs``: scenes, ``--rollo
 the environment (``--scene-characters``, ``--episode-clips``, ``--spacing``, ...) and of its interaction space (``--ddim-steps``,
 ``--tau``, ``--guidance-scale``, ``--seam-blend``, ``--order``, ...) is a flag; ``--help`` lists them.
 The reward per unit is r_smooth + r_div, the novelty earned only by leaving a partnership that
-lasted (``--novelty partners --div-tenure 2``, the defaults; ``--novelty grouping --div-tenure 1``
+lasted (``--novelty partners --div-tenure 3``, the defaults; ``--novelty grouping --div-tenure 1``
 is the paper's eq. 15 as written, ``mcia.interaction.env.PAPER_REWARD``). The planner chooses from
 ``--actions`` (``partnered``, the default: in a unit of four real dancers the three matchings, so
 nobody dances beside a virtual partner while a real one is there; ``all``: the paper's ten).

@@ -8,7 +8,10 @@ gradient into a rigid, time-smoothed step of the whole body.
   characters (the guidance *targets*) of ``min(|hip_a - hip_b|, tau)`` on the ground plane,
   averaged over members and frames — a social distance of ``tau`` metres;
 - ``J_acc`` (eq. 5): minus the mean squared joint acceleration (m/s^2) over ``seam_frames``
-  frames each side of the observed -> generated seam.
+  frames each side of the observed -> generated seam;
+- ``J_partner`` (not in the paper, off by default, ``lambda_partner``): minus the mean over
+  generated frames of ``max(|hip_a - hip_b| - partner_distance, 0)`` between the group's two real
+  members, a pull that brings a couple together (measured: by sliding them).
 
 The gradient is taken with respect to x0 alone (eq. 6, ``x0 + s * P(grad J)``), never through
 the network.
@@ -43,7 +46,7 @@ class GuidanceConfig:
     # while their hips are more than partner_distance apart, a hinge on the ground plane (measured,
     # docs/DECISIONS.md "A pull between partners"); 0: off, the paper's objective
     partner_weight: float = 0.0
-    partner_distance: float = 0.7  # metres, the data's median partner hip distance (salsa, held-out)
+    partner_distance: float = 0.7  # metres, about the data's median partner hip distance (salsa held-out: 0.72)
     seam_frames: int = 5  # frames on each side of the seam that J_acc looks at
     guidance_scale: float = 10.0  # s; measured: non-partner closeness 7.9 % off, 1.5 % at 3, 0.15 % at 10
     rigid_guidance: bool = True  # the hip gradient moves the whole body (see rigid_precondition)
@@ -72,7 +75,7 @@ def hips_xz(features: jax.Array) -> jax.Array:
 
 def guidance_objective(x0: jax.Array, frame: rep.CanonicalFrame, real: jax.Array, targets: Targets,
                        stats: rep.NormStats, observed: int, config: GuidanceConfig) -> jax.Array:
-    """``J`` (eqs. 4-5) for one group's window ``x0 [2, W, 262]`` (normalised, canonical) whose
+    """``J`` (eqs. 4-5, plus ``J_partner`` when ``partner_weight`` is set) for one group's window ``x0 [2, W, 262]`` (normalised, canonical) whose
     first ``observed`` frames are observed; real ``[2]`` (0: virtual partner or imaginary).
 
     Summing ``J_hip`` over targets (rather than averaging) keeps the push on an overlapping pair
@@ -83,17 +86,15 @@ def guidance_objective(x0: jax.Array, frame: rep.CanonicalFrame, real: jax.Array
     w = x0.shape[1]
     member = real.astype(jnp.float32)
     objective = 0.0
+    hips = pos[:, :, PELVIS][..., jnp.array([0, 2])]  # [2, W, 2]
+    generated = (jnp.arange(w) >= observed).astype(jnp.float32)
     if config.hip_weight:
-        hips = pos[:, :, PELVIS][..., jnp.array([0, 2])]  # [2, W, 2]
         d = jnp.sqrt(jnp.sum((hips[:, None] - targets.hips[None]) ** 2, axis=-1) + 1e-8)  # [2, K, W]
         capped = jnp.minimum(d, config.tau) * targets.valid[None, :, None]
-        generated = (jnp.arange(w) >= observed).astype(jnp.float32)
         per = jnp.sum(capped, axis=1) * generated[None] * member[:, None]  # [2, W]
         objective += config.hip_weight * jnp.sum(per) / jnp.maximum(jnp.sum(member) * jnp.sum(generated), 1.0)
     if config.partner_weight:
-        hips = pos[:, :, PELVIS][..., jnp.array([0, 2])]  # [2, W, 2]
         d = jnp.sqrt(jnp.sum((hips[0] - hips[1]) ** 2, axis=-1) + 1e-8)  # [W]
-        generated = (jnp.arange(w) >= observed).astype(jnp.float32)
         beyond = jnp.maximum(d - config.partner_distance, 0.0) * generated * member[0] * member[1]
         objective -= config.partner_weight * jnp.sum(beyond) / jnp.maximum(jnp.sum(generated), 1.0)
     if config.acc_weight:

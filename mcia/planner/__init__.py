@@ -126,10 +126,10 @@ def policy_by_name(planner: str, matchings_only: bool = False, flag: str = "--pl
     """A scene policy ``(key, scene) -> actions [U]`` by name: ``"learned"`` (the shipped planner,
     greedy), ``"random"`` (uniform re-groupings; ``matchings_only``: the three perfect matchings),
     ``"keep"`` (everyone keeps their partner), ``"hold_then_repair[:K]"`` (the hand-made rule,
-    :func:`rule_policy`, K clips, default RULE_HOLD: the reward's div_tenure, at least 2), or the path of a planner checkpoint; ``flag``: the
-    command-line flag a bad name is reported under; ``reach_m``: the rollout's reach limit, which
-    a learned planner's observation marks (None: the one it was trained with; see
-    :func:`load_policy`)."""
+    :func:`rule_policy`, K clips, default RULE_HOLD: the reward's div_tenure, at least 2), or the
+    path of a planner checkpoint; ``flag``: the command-line flag a bad name is reported under;
+    ``reach_m``: the rollout's reach limit, which a learned planner's observation marks (None: the
+    one it was trained with; see :func:`load_policy`)."""
     if planner == "random":
         return lambda k, s: SC.random_policy(k, s, matchings_only)
     if planner == "keep":

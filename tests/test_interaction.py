@@ -324,9 +324,11 @@ def test_partner_pull_is_a_hinge_on_the_partners_distance():
         return dataclasses.replace(CFG.guidance, hip_weight=0.0, acc_weight=0.0, partner_weight=weight,
                                    partner_distance=distance)
 
+    objective = jax.jit(lambda x, r, g: GD.guidance_objective(x, frame, r, none, STATS01, CFG.observed, g),
+                        static_argnums=2)
+
     def j(weight, distance, real=jnp.ones(2), x=window):
-        g = config(weight, distance)
-        return jax.jit(lambda x, r: GD.guidance_objective(x, frame, r, none, STATS01, CFG.observed, g))(x, real)
+        return objective(x, real, config(weight, distance))
 
     assert float(j(1.0, 0.5)) == pytest.approx(-0.3, abs=1e-4)
     assert float(j(2.0, 0.5)) == pytest.approx(-0.6, abs=2e-4)
